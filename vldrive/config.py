@@ -1,0 +1,352 @@
+"""Model configuration: one dataclass per component, composed into `VLDriveConfig`.
+
+Importable without torch (the server's CLI and the simulator read presets without it).
+Every config validates itself and names the offending field, e.g.
+``ConfigError("lm.n_heads: 30 does not divide lm.hidden 512")``.
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+from dataclasses import dataclass, field, fields
+from typing import Any
+
+
+class ConfigError(ValueError):
+    """A config field is invalid; the message starts with the dotted field name."""
+
+
+def _require(cond: bool, name: str, msg: str) -> None:
+    if not cond:
+        raise ConfigError(f"{name}: {msg}")
+
+
+def _positive_int(value: Any, name: str) -> None:
+    _require(isinstance(value, int) and not isinstance(value, bool) and value > 0,
+             name, f"must be a positive integer, got {value!r}")
+
+
+@dataclass
+class EncoderConfig:
+    """LMDrive's "memfuser" vision encoder (ResNet-d cameras + PointPillars LiDAR + transformer).
+
+    The defaults are LMDrive's exact sizes (N = 106 tokens of C = 256).
+    """
+    front_size: int = 224            # front view crop (square), stride-32 → 7×7 tokens
+    side_size: int = 128             # left / right / rear / center crops → 4×4 tokens each
+    stem_width: int = 32             # ResNet-d deep stem width (3→w→w→2w)
+    layers: tuple[int, ...] = (3, 4, 6, 3)   # Bottleneck blocks per stage (resnet50d)
+    base_width: int = 64             # bottleneck width of stage 1; stage s uses base·2^s, out ×4
+    d_model: int = 256               # C: transformer width and output token width
+    n_heads: int = 8
+    ffn_dim: int = 2048
+    enc_layers: int = 1
+    dec_layers: int = 3
+    dropout: float = 0.1             # only active in training mode
+    lidar_x_range: tuple[float, float] = (-25.0, 35.0)
+    lidar_y_range: tuple[float, float] = (-30.0, 30.0)
+    pixels_per_meter: float = 4.0    # pillar grid resolution (240×240 at the defaults)
+    pillar_channels: int = 32        # PointNet 9→32→32
+    lidar_channels: tuple[int, int, int] = (32, 64, 64)   # conv stages at strides 2/4/8
+    bev_crop: int = 5                # crop [c:-c] of the stride-4 BEV map (60² → 50²)
+    bev_pool: int = 10               # BEV output pooled to bev_pool² tokens
+    num_waypoint_queries: int = 5
+    max_points: int = 40000
+
+    @property
+    def grid_size(self) -> int:
+        return int(round((self.lidar_x_range[1] - self.lidar_x_range[0]) * self.pixels_per_meter))
+
+    @property
+    def bev_size(self) -> int:
+        return self.grid_size // 4 - 2 * self.bev_crop
+
+    @property
+    def n_tokens(self) -> int:
+        # pooled BEV grid + 1 traffic-light query + waypoint queries
+        return self.bev_pool ** 2 + 1 + self.num_waypoint_queries
+
+    def validate(self, prefix: str = "encoder") -> None:
+        for name in ("front_size", "side_size", "stem_width", "base_width", "d_model", "n_heads",
+                     "ffn_dim", "enc_layers", "dec_layers", "pillar_channels", "bev_pool",
+                     "num_waypoint_queries", "max_points"):
+            _positive_int(getattr(self, name), f"{prefix}.{name}")
+        _require(self.bev_crop >= 0, f"{prefix}.bev_crop", f"must be >= 0, got {self.bev_crop}")
+        for name in ("front_size", "side_size"):
+            _require(getattr(self, name) % 32 == 0, f"{prefix}.{name}",
+                     f"must be a multiple of 32 (ResNet stride), got {getattr(self, name)}")
+        _require(self.d_model % self.n_heads == 0, f"{prefix}.n_heads",
+                 f"{self.n_heads} does not divide {prefix}.d_model {self.d_model}")
+        _require(len(self.layers) == 4 and all(isinstance(x, int) and x > 0 for x in self.layers),
+                 f"{prefix}.layers", f"must be 4 positive block counts, got {self.layers!r}")
+        _require(len(self.lidar_channels) == 3, f"{prefix}.lidar_channels",
+                 f"must have 3 entries, got {self.lidar_channels!r}")
+        x0, x1 = self.lidar_x_range
+        y0, y1 = self.lidar_y_range
+        _require(x1 > x0, f"{prefix}.lidar_x_range", f"empty range {self.lidar_x_range}")
+        _require(abs((x1 - x0) - (y1 - y0)) < 1e-9, f"{prefix}.lidar_y_range",
+                 "must span the same length as lidar_x_range (square BEV grid)")
+        _require(self.pixels_per_meter > 0, f"{prefix}.pixels_per_meter", "must be > 0")
+        _require(self.grid_size % 8 == 0, f"{prefix}.pixels_per_meter",
+                 f"grid size {self.grid_size} must be a multiple of 8 (conv strides 2/4/8)")
+        _require(self.bev_size > 0 and self.bev_size % self.bev_pool == 0, f"{prefix}.bev_pool",
+                 f"{self.bev_pool} must divide the cropped BEV size {self.bev_size}")
+
+
+@dataclass
+class PruningConfig:
+    """CCDP: token sparsification (eqs. 1-4) and the training-only reconstruction branch."""
+    keep_ratio: float = 0.3          # R: target fraction of kept tokens (L_prun)
+    min_keep: int = 8                # inference never keeps fewer tokens than this
+    gumbel_tau: float = 1.0
+    rec_layers: int = 4              # reconstruction transformer (training only)
+    rec_heads: int = 8
+    rec_ffn_dim: int = 1024
+
+    def validate(self, prefix: str = "pruning") -> None:
+        _require(0.0 < self.keep_ratio <= 1.0, f"{prefix}.keep_ratio",
+                 f"must be in (0, 1], got {self.keep_ratio}")
+        _positive_int(self.min_keep, f"{prefix}.min_keep")
+        _require(self.gumbel_tau > 0, f"{prefix}.gumbel_tau", f"must be > 0, got {self.gumbel_tau}")
+        for name in ("rec_layers", "rec_heads", "rec_ffn_dim"):
+            _positive_int(getattr(self, name), f"{prefix}.{name}")
+
+
+@dataclass
+class MEFAConfig:
+    """Memory bank + temporal encoding + BLIP-2-style Q-Former with kept tokens as queries."""
+    memory_frames: int = 10          # Z
+    te_hidden: int = 512             # TE = MLP([F; B_avg]) hidden width
+    qformer_hidden: int = 768
+    qformer_layers: int = 12
+    qformer_heads: int = 12
+    qformer_ffn_dim: int = 3072
+    cross_attention_freq: int = 2    # cross-attention in every 2nd layer, as BLIP-2
+    norm_eps: float = 1e-12          # BERT LayerNorm eps
+
+    def validate(self, prefix: str = "mefa") -> None:
+        for name in ("memory_frames", "te_hidden", "qformer_hidden", "qformer_layers",
+                     "qformer_heads", "qformer_ffn_dim", "cross_attention_freq"):
+            _positive_int(getattr(self, name), f"{prefix}.{name}")
+        _require(self.qformer_hidden % self.qformer_heads == 0, f"{prefix}.qformer_heads",
+                 f"{self.qformer_heads} does not divide {prefix}.qformer_hidden {self.qformer_hidden}")
+
+
+@dataclass
+class LMConfig:
+    """Lite LLaMA: RMSNorm, RoPE, GQA, SwiGLU; DDIA or plain causal attention."""
+    vocab_size: int = 32000
+    hidden: int = 2048
+    n_layers: int = 22
+    n_heads: int = 32
+    n_kv_heads: int = 4
+    ffn_dim: int = 5632
+    rope_theta: float = 10000.0
+    norm_eps: float = 1e-5
+    attention: str = "ddia"          # "ddia" (the paper) or "causal" (a plain LLaMA)
+    max_text_tokens: int = 256       # all text segments of one session together
+
+    @property
+    def head_dim(self) -> int:
+        return self.hidden // self.n_heads
+
+    def validate(self, prefix: str = "lm") -> None:
+        for name in ("vocab_size", "hidden", "n_layers", "n_heads", "n_kv_heads", "ffn_dim",
+                     "max_text_tokens"):
+            _positive_int(getattr(self, name), f"{prefix}.{name}")
+        _require(self.hidden % self.n_heads == 0, f"{prefix}.n_heads",
+                 f"{self.n_heads} does not divide {prefix}.hidden {self.hidden}")
+        _require(self.head_dim % 2 == 0, f"{prefix}.n_heads",
+                 f"head dim {self.head_dim} must be even for RoPE")
+        _require(self.n_heads % self.n_kv_heads == 0, f"{prefix}.n_kv_heads",
+                 f"{self.n_kv_heads} does not divide {prefix}.n_heads {self.n_heads}")
+        _require(self.attention in ("ddia", "causal"), f"{prefix}.attention",
+                 f"must be 'ddia' or 'causal', got {self.attention!r}")
+        _require(self.rope_theta > 0, f"{prefix}.rope_theta", "must be > 0")
+        _require(self.norm_eps > 0, f"{prefix}.norm_eps", "must be > 0")
+
+
+@dataclass
+class HeadsConfig:
+    num_waypoints: int = 5           # 5 × (x, y), 0.5 s apart
+    end_classes: int = 2
+
+    def validate(self, prefix: str = "heads") -> None:
+        _positive_int(self.num_waypoints, f"{prefix}.num_waypoints")
+        _require(self.end_classes == 2, f"{prefix}.end_classes", "must be 2")
+
+
+@dataclass
+class LossConfig:
+    waypoint_weight: float = 1.0
+    end_weight: float = 0.2          # LMDrive's 0.2 · CE(end flag)
+    prun_weight: float = 10.0        # λ1
+    rec_weight: float = 1.0          # λ2
+
+    def validate(self, prefix: str = "loss") -> None:
+        for f in fields(self):
+            _require(getattr(self, f.name) >= 0, f"{prefix}.{f.name}", "must be >= 0")
+
+
+@dataclass
+class VLDriveConfig:
+    name: str = "custom"
+    encoder: EncoderConfig = field(default_factory=EncoderConfig)
+    pruning: PruningConfig = field(default_factory=PruningConfig)
+    mefa: MEFAConfig = field(default_factory=MEFAConfig)
+    lm: LMConfig = field(default_factory=LMConfig)
+    heads: HeadsConfig = field(default_factory=HeadsConfig)
+    loss: LossConfig = field(default_factory=LossConfig)
+    frame_window: int = 40           # LM frames visible to a visual query (incl. its own)
+    lm_frame_stride: int = 2         # LM commits every 2nd frame (0.2 s at 10 Hz)
+    end_threshold: float = 0.75      # P(end) above this clears the frame cache
+
+    def validate(self) -> "VLDriveConfig":
+        self.encoder.validate()
+        self.pruning.validate()
+        self.mefa.validate()
+        self.lm.validate()
+        self.heads.validate()
+        self.loss.validate()
+        _positive_int(self.frame_window, "frame_window")
+        _positive_int(self.lm_frame_stride, "lm_frame_stride")
+        _require(0.0 < self.end_threshold < 1.0, "end_threshold",
+                 f"must be in (0, 1), got {self.end_threshold}")
+        _require(self.pruning.min_keep <= self.encoder.n_tokens, "pruning.min_keep",
+                 f"{self.pruning.min_keep} exceeds the encoder's {self.encoder.n_tokens} tokens")
+        _require(self.encoder.d_model % self.pruning.rec_heads == 0, "pruning.rec_heads",
+                 f"{self.pruning.rec_heads} does not divide encoder.d_model {self.encoder.d_model}")
+        _require(self.encoder.d_model % 2 == 0, "encoder.d_model", "must be even (C/2 scorer)")
+        return self
+
+    # --- serialisation -------------------------------------------------------------------
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    def to_json(self) -> str:
+        return json.dumps(self.to_dict(), indent=2, sort_keys=True)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "VLDriveConfig":
+        sub = {"encoder": EncoderConfig, "pruning": PruningConfig, "mefa": MEFAConfig,
+               "lm": LMConfig, "heads": HeadsConfig, "loss": LossConfig}
+        known = {f.name for f in fields(cls)}
+        unknown = sorted(set(d) - known)
+        if unknown:
+            raise ConfigError(f"{unknown[0]}: unknown config field")
+        kwargs: dict[str, Any] = {}
+        for k, v in d.items():
+            if k in sub:
+                sub_known = {f.name for f in fields(sub[k])}
+                bad = sorted(set(v) - sub_known)
+                if bad:
+                    raise ConfigError(f"{k}.{bad[0]}: unknown config field")
+                vals = {kk: tuple(vv) if isinstance(vv, list) else vv for kk, vv in v.items()}
+                kwargs[k] = sub[k](**vals)
+            else:
+                kwargs[k] = v
+        return cls(**kwargs).validate()
+
+    @classmethod
+    def from_name(cls, name: str) -> "VLDriveConfig":
+        if name not in PRESETS:
+            raise ConfigError(f"preset: unknown preset {name!r}; choose one of {sorted(PRESETS)}")
+        return PRESETS[name]().validate()
+
+    def replace(self, **kw) -> "VLDriveConfig":
+        return dataclasses.replace(self, **kw).validate()
+
+
+# --- presets ---------------------------------------------------------------------------------
+
+def _tiny() -> VLDriveConfig:
+    # Same structure as the paper model, every width shrunk: a step takes milliseconds on CPU.
+    return VLDriveConfig(
+        name="vldrive-tiny",
+        encoder=EncoderConfig(front_size=64, side_size=32, stem_width=8, layers=(1, 1, 1, 1),
+                              base_width=8, d_model=32, n_heads=4, ffn_dim=64, enc_layers=1,
+                              dec_layers=1, pixels_per_meter=2.0, pillar_channels=8,
+                              lidar_channels=(8, 16, 16), bev_crop=5, bev_pool=4,
+                              max_points=40000),
+        pruning=PruningConfig(keep_ratio=0.3, min_keep=3, rec_layers=4, rec_heads=4,
+                              rec_ffn_dim=64),
+        mefa=MEFAConfig(memory_frames=10, te_hidden=32, qformer_hidden=48, qformer_layers=2,
+                        qformer_heads=4, qformer_ffn_dim=96),
+        lm=LMConfig(vocab_size=512, hidden=64, n_layers=2, n_heads=4, n_kv_heads=2, ffn_dim=128,
+                    max_text_tokens=128),
+        frame_window=40, lm_frame_stride=2,
+    )
+
+
+def _small() -> VLDriveConfig:
+    # The CPU serving default: LMDrive's token layout (106 × 256) from a reduced encoder
+    # (smaller crops and LiDAR grid) feeding a 4-layer 512-wide LM; real time on 2 cores.
+    return VLDriveConfig(
+        name="vldrive-small",
+        encoder=EncoderConfig(front_size=128, side_size=64, stem_width=16, layers=(1, 1, 1, 1),
+                              base_width=16, d_model=128, n_heads=4, ffn_dim=256, enc_layers=1,
+                              dec_layers=2, pixels_per_meter=2.0, pillar_channels=16,
+                              lidar_channels=(16, 32, 32), bev_crop=5, bev_pool=10),
+        pruning=PruningConfig(keep_ratio=0.3, min_keep=8, rec_layers=4, rec_heads=4,
+                              rec_ffn_dim=256),
+        mefa=MEFAConfig(memory_frames=10, te_hidden=128, qformer_hidden=256, qformer_layers=4,
+                        qformer_heads=4, qformer_ffn_dim=512),
+        lm=LMConfig(vocab_size=512, hidden=512, n_layers=4, n_heads=8, n_kv_heads=2,
+                    ffn_dim=1376, max_text_tokens=256),
+        frame_window=40, lm_frame_stride=2,
+    )
+
+
+def _paper_connector() -> tuple[PruningConfig, MEFAConfig]:
+    # R = 0.3, Z = 10, LMDrive-size Q-Former (BERT-base: 768 hidden, 12 layers, xattn every 2nd)
+    return (PruningConfig(keep_ratio=0.3, min_keep=8, rec_layers=4, rec_heads=8, rec_ffn_dim=1024),
+            MEFAConfig(memory_frames=10, te_hidden=512, qformer_hidden=768, qformer_layers=12,
+                       qformer_heads=12, qformer_ffn_dim=3072, cross_attention_freq=2))
+
+
+def _llama_star() -> VLDriveConfig:
+    pruning, mefa = _paper_connector()
+    return VLDriveConfig(
+        name="vldrive-llama-star", encoder=EncoderConfig(), pruning=pruning, mefa=mefa,
+        lm=LMConfig(vocab_size=32000, hidden=4096, n_layers=4, n_heads=32, n_kv_heads=32,
+                    ffn_dim=11008, rope_theta=10000.0, norm_eps=1e-6),
+    )
+
+
+def _tinyllama() -> VLDriveConfig:
+    pruning, mefa = _paper_connector()
+    return VLDriveConfig(
+        name="vldrive-tinyllama", encoder=EncoderConfig(), pruning=pruning, mefa=mefa,
+        lm=LMConfig(vocab_size=32000, hidden=2048, n_layers=22, n_heads=32, n_kv_heads=4,
+                    ffn_dim=5632, rope_theta=10000.0, norm_eps=1e-5),
+    )
+
+
+PRESETS = {
+    "vldrive-tiny": _tiny,
+    "vldrive-small": _small,
+    "vldrive-llama-star": _llama_star,
+    "vldrive-tinyllama": _tinyllama,
+}
+
+# Sensor layout shared by the encoder, the server's codec and the simulator.
+CAMERA_VIEWS = ("front", "left", "right", "rear")     # what a client sends
+ENCODER_VIEWS = ("front", "left", "right", "center", "rear")  # what the encoder sees
+
+def sensor_spec(cfg: VLDriveConfig) -> dict:
+    """What a client must send for this model (the server publishes it at GET /v1/model)."""
+    e = cfg.encoder
+    return {
+        "cameras": {"front": [e.front_size, e.front_size], "left": [e.side_size, e.side_size],
+                    "right": [e.side_size, e.side_size], "rear": [e.side_size, e.side_size]},
+        "center_crop": e.side_size,
+        "lidar": {"format": "float32le[N,4] (x, y, z, intensity)", "max_points": e.max_points,
+                  "x_range": list(e.lidar_x_range), "y_range": list(e.lidar_y_range)},
+        "tokens_per_frame": e.n_tokens,
+        "token_dim": e.d_model,
+    }
+
+
+# Presets are validated at import so a bad edit fails loudly and early.
+for _fn in PRESETS.values():
+    _fn().validate()

@@ -1,0 +1,293 @@
+"""VLDrive: encoder → CCDP → MEFA → lite LM with DDIA → heads.
+
+Two entry points over the same weights:
+
+* `forward_clip` — training / reference: a batch of clips of consecutive frames, the LM run
+  over the whole token sequence with the explicit DDIA (and frame-window) mask.
+* `step` — serving: one new frame for each of several sessions, batched with ragged kept counts,
+  against each session's `SessionState` (memory bank, text and visual KV caches). Equal to
+  `forward_clip` over the same sequence (tests/test_incremental.py).
+
+Frame stride: the memory bank takes every frame; the LM computes every frame against its cache
+(so the newest frame is always predicted) but commits it to the cache only on stride frames.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+import torch.nn as nn
+
+from .config import VLDriveConfig
+from .encoder import LMDriveEncoder
+from .heads import Heads
+from .lm import LiteLM, TokenLayout
+from .mefa import MEFA, clip_memory_average, memory_average
+from .pruning import TokenReconstructor, TokenScorer, keep_mask, pack_kept
+from .state import SessionState
+
+
+@dataclass
+class StepResult:
+    waypoints: torch.Tensor      # (K, 2) model frame (x right, forward = −y), metres
+    end_logits: torch.Tensor     # (2,)
+    end_prob: float
+    end_fired: bool              # P(end) > threshold: the frame cache and notices were cleared
+    kept_tokens: int
+    committed: bool              # this frame entered the LM cache
+    evicted_frames: int
+
+
+@dataclass
+class ClipOutput:
+    waypoints: torch.Tensor      # (B, T, K, 2); meaningful where lm_frames
+    end_logits: torch.Tensor     # (B, T, 2)
+    lm_frames: torch.Tensor      # (B, T) bool
+    keep: torch.Tensor           # (B, T, N) 0/1 mask (straight-through in training)
+    log_probs: torch.Tensor      # (B, T, N, 2) scorer output
+    feats: torch.Tensor          # (B, T, N, C) encoder features (reconstruction target)
+    reconstruction: torch.Tensor | None   # (B, T, N, C) when the reconstruction branch ran
+
+
+class VLDrive(nn.Module):
+    def __init__(self, cfg: VLDriveConfig, with_reconstruction: bool = False):
+        super().__init__()
+        cfg.validate()
+        self.cfg = cfg
+        e, lm = cfg.encoder, cfg.lm
+        self.encoder = LMDriveEncoder(e)
+        self.scorer = TokenScorer(e.d_model)
+        self.mefa = MEFA(cfg.mefa, e.n_tokens, e.d_model, lm.hidden)
+        self.lm = LiteLM(lm)
+        self.heads = Heads(lm.hidden, cfg.heads)
+        # training-only: never built for serving, never loaded from a serving checkpoint
+        self.reconstructor = (TokenReconstructor(e.n_tokens, e.d_model, lm.hidden, cfg.pruning)
+                              if with_reconstruction else None)
+
+    @property
+    def dtype(self) -> torch.dtype:
+        return self.lm.embed_tokens.weight.dtype
+
+    # ------------------------------------------------------------------ shared pieces
+    def encode(self, inputs: dict) -> torch.Tensor:
+        """Sensor dict (see encoder.py) → features (B, N, C)."""
+        return self.encoder(inputs)
+
+    def connect(self, feats: torch.Tensor, mem_avg: torch.Tensor, sample: bool):
+        """feats, mem_avg (B, N, C) → F^v (B, K, H), idx/valid (B, K), counts, mask, log_probs."""
+        log_probs = self.scorer(feats)                                  # (B, N, 2)
+        mask = keep_mask(log_probs, self.cfg.pruning.min_keep, tau=self.cfg.pruning.gumbel_tau,
+                         sample=sample)                                 # (B, N)
+        idx, valid, counts = pack_kept(mask)
+        fv = self.mefa(feats, mem_avg, idx, valid, mask)                # (B, K, H)
+        return fv, idx, valid, counts, mask, log_probs
+
+    # ------------------------------------------------------------------ session API
+    def new_state(self, frame_window: int | None = None,
+                  lm_frame_stride: int | None = None) -> SessionState:
+        w = self.cfg.frame_window if frame_window is None else frame_window
+        s = self.cfg.lm_frame_stride if lm_frame_stride is None else lm_frame_stride
+        if w < 1:
+            raise ValueError(f"frame_window: must be >= 1, got {w}")
+        if s < 1:
+            raise ValueError(f"lm_frame_stride: must be >= 1, got {s}")
+        return SessionState(self.cfg.lm.n_layers, self.cfg.mefa.memory_frames, w, s)
+
+    def _check_text(self, state: SessionState, ids: list[int], field: str, base: int) -> None:
+        limit = self.cfg.lm.max_text_tokens
+        if base + len(ids) > limit:
+            raise ValueError(f"{field}: {base + len(ids)} text tokens exceed the limit of {limit}")
+        bad = [i for i in ids if not 0 <= i < self.cfg.lm.vocab_size]
+        if bad:
+            raise ValueError(f"{field}: token id {bad[0]} outside the vocabulary "
+                             f"[0, {self.cfg.lm.vocab_size})")
+
+    @torch.no_grad()
+    def set_instruction(self, state: SessionState, ids: list[int]) -> None:
+        """New navigation instruction: text restarts; the LM's frame cache is cleared (as
+        LMDrive clears its frame buffer); the memory bank is kept."""
+        self._check_text(state, ids, "instruction", 0)
+        k, v = self._prefill(ids, [], [])
+        from .kv_cache import TextKV
+        text = TextKV().appended(k, v, arrival=state.frames_seen)
+        state.text = text
+        state.text_ids = [list(ids)]
+        state.vis.clear()
+        state.frames_since_reset = 0
+
+    @torch.no_grad()
+    def add_notice(self, state: SessionState, ids: list[int]) -> None:
+        """A notice is a later text segment; frames from the next one on attend to it."""
+        self._check_text(state, ids, "notice", state.text.length)
+        k, v = self._prefill(ids, state.text.raw_k(), state.text.v)
+        state.text = state.text.appended(k, v, arrival=state.frames_seen)
+        state.text_ids = state.text_ids + [list(ids)]
+
+    def _prefill(self, ids: list[int], past_k, past_v):
+        lm = self.cfg.lm
+        if not ids:
+            empty = self.lm.embed_tokens.weight.new_zeros(lm.n_kv_heads, 0, lm.head_dim)
+            return [empty] * lm.n_layers, [empty] * lm.n_layers
+        t = torch.tensor(ids, dtype=torch.long, device=self.lm.embed_tokens.weight.device)
+        return self.lm.prefill_text(t, past_k, past_v)
+
+    @torch.no_grad()
+    def step(self, states: list[SessionState], feats: torch.Tensor,
+             clear_on_end: bool = True) -> list[StepResult]:
+        """One new frame per session. feats (B, N, C) encoder features, B = len(states).
+
+        Everything is computed before any state is touched, so an exception leaves every
+        session unchanged.
+        """
+        B = len(states)
+        if feats.shape[0] != B:
+            raise ValueError(f"feats: batch {feats.shape[0]} != {B} states")
+        if self.cfg.lm.attention != "ddia":
+            raise ValueError("lm.attention: incremental steps need 'ddia' (causal is a "
+                             "reference mode for checking against a plain LLaMA)")
+        lm = self.cfg.lm
+        feats = feats.to(self.dtype)
+        mem_avg = torch.stack([
+            memory_average(torch.stack(list(s.memory)) if s.memory else None, feats[b])
+            for b, s in enumerate(states)])                             # (B, N, C)
+        fv, _, _, counts, _, _ = self.connect(feats, mem_avg, sample=False)
+        x = torch.cat([fv[b, :n] for b, n in enumerate(counts)], dim=0)  # (Σn, H)
+        empty2 = fv.new_zeros(lm.n_kv_heads, 0, 2 * lm.head_dim)
+        empty1 = fv.new_zeros(lm.n_kv_heads, 0, lm.head_dim)
+        text_kv, vis_kv = [], []
+        for s in states:
+            text_kv.append((s.text.k2, s.text.v) if s.text.k2 else
+                           ([empty2] * lm.n_layers, [empty1] * lm.n_layers))
+            ck, cv = s.vis.live()
+            vis_kv.append((ck, cv) if ck else ([empty2] * lm.n_layers, [empty1] * lm.n_layers))
+        h, new_k, new_v = self.lm.step_visual(x, counts, [s.vis.next_pos for s in states],
+                                              text_kv, vis_kv)
+        last = torch.tensor(counts).cumsum(0) - 1
+        wp, end = self.heads(h[last])                                   # (B, K, 2), (B, 2)
+        p_end = torch.softmax(end.float(), dim=-1)[:, 1]
+
+        # ---- commit: from here on nothing can fail halfway
+        out = []
+        for b, s in enumerate(states):
+            s.memory.append(feats[b])
+            while len(s.memory) > s.memory_frames:
+                s.memory.popleft()
+            committed = s.commits_next
+            evicted = 0
+            if committed:
+                s.vis.append(new_k[b], new_v[b])
+                # the next frame sees at most window−1 cached frames plus itself
+                evicted = s.vis.evict_to(s.frame_window - 1)
+            s.frames_seen += 1
+            s.frames_since_reset += 1
+            fired = bool(p_end[b] > self.cfg.end_threshold)
+            if fired and clear_on_end:
+                s.vis.clear()
+                s.text = s.text.truncated(1)       # notices go, the instruction stays
+                s.text_ids = s.text_ids[:1]
+                s.frames_since_reset = 0
+            out.append(StepResult(wp[b].float(), end[b].float(), float(p_end[b]), fired,
+                                  counts[b], committed, evicted))
+        return out
+
+    # ------------------------------------------------------------------ training / reference
+    def forward_clip(self, feats: torch.Tensor, texts: list[list[tuple[int, list[int]]]],
+                     lm_frames: torch.Tensor | None = None, sample: bool | None = None,
+                     window: int | None = None) -> ClipOutput:
+        """feats (B, T, N, C) encoder features of consecutive frames (the memory-bank rate).
+
+        texts[b]: text segments (arrival frame, token ids) in arrival order; the instruction
+        first (arrival 0). lm_frames (B, T) bool: frames that enter the LM sequence (default all).
+        sample: Gumbel sampling for the keep mask (default: self.training).
+        """
+        B, T, N, C = feats.shape
+        sample = self.training if sample is None else sample
+        window = self.cfg.frame_window if window is None else window
+        if lm_frames is None:
+            lm_frames = torch.ones(B, T, dtype=torch.bool, device=feats.device)
+        feats = feats.to(self.dtype)
+        mem_avg = clip_memory_average(feats, self.cfg.mefa.memory_frames)
+        flat = feats.reshape(B * T, N, C)
+        fv, idx, valid, counts, mask, log_probs = self.connect(
+            flat, mem_avg.reshape(B * T, N, C), sample)
+
+        x, layout, last_pos = self._build_sequences(fv, counts, texts, lm_frames)
+        h = self.lm.forward_full(x, layout, window=window)              # (B, L, H)
+        gather = last_pos.clamp(min=0)                                  # (B, T)
+        h_last = h.gather(1, gather[..., None].expand(-1, -1, h.shape[-1]))  # (B, T, H)
+        wp, end = self.heads(h_last)
+        rec = None
+        if self.reconstructor is not None and self.training:
+            rec = self.reconstructor(fv, idx, valid, mask).reshape(B, T, N, C)
+        return ClipOutput(wp, end, lm_frames, mask.reshape(B, T, N),
+                          log_probs.reshape(B, T, N, 2), feats, rec)
+
+    def _build_sequences(self, fv: torch.Tensor, counts: list[int], texts, lm_frames):
+        """Lay out text segments and LM frames' visual tokens per clip, in insertion order
+        (a notice goes right before the first frame at or after its arrival)."""
+        B, T = lm_frames.shape
+        causal = self.cfg.lm.attention == "causal"
+        dev = fv.device
+        emb = self.lm.embed_tokens
+        seqs, attrs, lasts = [], [], []
+        for b in range(B):
+            pieces, a = [], {k: [] for k in ("is_text", "pos", "segment", "arrival", "frame")}
+            last = torch.full((T,), -1, dtype=torch.long)
+            segs = list(texts[b])
+            si, tpos, vpos, fidx, L = 0, 0, 0, 0, 0
+
+            def put_text(si, arrival, ids):
+                nonlocal tpos, L
+                n = len(ids)
+                if n:
+                    pieces.append(emb(torch.tensor(ids, dtype=torch.long, device=dev)))
+                a["is_text"] += [True] * n
+                a["pos"] += list(range(tpos, tpos + n))
+                a["segment"] += [si] * n
+                a["arrival"] += [arrival] * n
+                a["frame"] += [-1] * n
+                tpos += n
+                L += n
+
+            for t in range(T):
+                if not bool(lm_frames[b, t]):
+                    continue
+                while si < len(segs) and segs[si][0] <= t:
+                    put_text(si, *segs[si])
+                    si += 1
+                n = counts[b * T + t]
+                pieces.append(fv[b * T + t, :n])
+                a["is_text"] += [False] * n
+                a["pos"] += list(range(vpos, vpos + n))
+                a["segment"] += [-1] * n
+                a["arrival"] += [t] * n
+                a["frame"] += [fidx] * n
+                vpos += n
+                fidx += 1
+                L += n
+                last[t] = L - 1
+            while si < len(segs):
+                put_text(si, *segs[si])
+                si += 1
+            if causal:
+                a["pos"] = list(range(L))       # a plain LLaMA: one position sequence
+            seqs.append(torch.cat(pieces, dim=0) if pieces else fv.new_zeros(0, fv.shape[-1]))
+            attrs.append(a)
+            lasts.append(last)
+        Lmax = max(s.shape[0] for s in seqs)
+        H = fv.shape[-1]
+        x = fv.new_zeros(B, Lmax, H)
+        cols = {k: torch.zeros(B, Lmax, dtype=torch.long) for k in ("pos", "segment", "arrival",
+                                                                     "frame")}
+        is_text = torch.zeros(B, Lmax, dtype=torch.bool)
+        valid = torch.zeros(B, Lmax, dtype=torch.bool)
+        for b, (s, a) in enumerate(zip(seqs, attrs)):
+            n = s.shape[0]
+            x[b, :n] = s
+            is_text[b, :n] = torch.tensor(a["is_text"], dtype=torch.bool)
+            valid[b, :n] = True
+            for k in cols:
+                cols[k][b, :n] = torch.tensor(a[k], dtype=torch.long)
+        layout = TokenLayout(is_text.to(dev), cols["pos"].to(dev), cols["segment"].to(dev),
+                             cols["arrival"].to(dev), cols["frame"].to(dev), valid.to(dev))
+        return x, layout, torch.stack(lasts).to(dev)
