@@ -178,6 +178,22 @@ def test_reference_features_fp32(ref_model, ref_io):
 
 
 @needs_ref
+def test_reference_batched_with_a_ragged_sample(ref_model, ref_io):
+    # B=2: the reference frame beside a frame with far fewer points (its rows past num_points
+    # hold junk that must be ignored); sample 0 must still reproduce the reference.
+    x, out = ref_io
+    other = random_inputs(EncoderConfig(), [5000], seed=5, pad_to=x["lidar"].shape[1])
+    other["lidar"][:, 5000:] = 7.0                         # junk inside the BEV range
+    xb = {k: torch.cat([x[k], other[k]]) for k in x}
+    with torch.no_grad():
+        y = ref_model(xb)
+        alone = ref_model({k: v[:, :5000] if k == "lidar" else v for k, v in other.items()})
+    assert y.shape == (2, 106, 256)
+    assert (y[:1] - out["features"]).abs().max().item() <= 5e-5
+    assert (y[1:] - alone).abs().max().item() <= 1e-5
+
+
+@needs_ref
 def test_reference_features_bf16(ref_model, ref_io):
     x, out = ref_io
     m = copy.deepcopy(ref_model).to(torch.bfloat16)

@@ -63,7 +63,7 @@ def keep_mask(log_probs: torch.Tensor, min_keep: int, *, tau: float = 1.0,
     hard = torch.where(short, hard | top, hard)
     hard = hard.to(log_probs.dtype)
     if sample:
-        return hard + soft - soft.detach()   # straight-through
+        return hard + (soft - soft.detach())   # straight-through; value exactly 0/1
     return hard
 
 

@@ -1,0 +1,167 @@
+"""Checkpoints: a directory of config.json + model.safetensors + tokenizer.json.
+
+Loading never unpickles: weights come from safetensors (or, for foreign `.pt` files,
+`torch.load(weights_only=True)` in checkpoint_lmdrive). Also imports HF LLaMA-family language
+models (config.json + model.safetensors[.index.json] with HF key names) and LMDrive encoders.
+"""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import torch
+from safetensors import safe_open
+from safetensors.torch import save_file
+
+from .checkpoint_lmdrive import import_lmdrive_encoder, load_lmdrive_checkpoint  # noqa: F401
+from .config import ConfigError, LMConfig, VLDriveConfig
+from .model import VLDrive
+from .tokenizer import InstructionTokenizer
+
+FORMAT = "vldrive-checkpoint"
+VERSION = 1
+CONFIG_FILE, WEIGHTS_FILE, TOKENIZER_FILE = "config.json", "model.safetensors", "tokenizer.json"
+TRAINING_ONLY_PREFIXES = ("reconstructor.",)
+
+DTYPES = {"fp32": torch.float32, "float32": torch.float32, "bf16": torch.bfloat16,
+          "bfloat16": torch.bfloat16}
+
+
+def parse_dtype(name: str | torch.dtype) -> torch.dtype:
+    if isinstance(name, torch.dtype):
+        return name
+    if name not in DTYPES:
+        raise ValueError(f"dtype: must be one of fp32, bf16; got {name!r}")
+    return DTYPES[name]
+
+
+def save_checkpoint(model: VLDrive, directory: str | Path, tokenizer: InstructionTokenizer,
+                    include_training: bool = False, metadata: dict | None = None) -> Path:
+    """Write the three files. The reconstruction branch is saved only if include_training."""
+    d = Path(directory)
+    d.mkdir(parents=True, exist_ok=True)
+    if tokenizer.vocab_size > model.cfg.lm.vocab_size:
+        raise ValueError(f"tokenizer: vocab {tokenizer.vocab_size} exceeds lm.vocab_size "
+                         f"{model.cfg.lm.vocab_size}")
+    sd = {k: v.detach().contiguous() for k, v in model.state_dict().items()
+          if include_training or not k.startswith(TRAINING_ONLY_PREFIXES)}
+    save_file(sd, str(d / WEIGHTS_FILE), metadata={"format": FORMAT, "version": str(VERSION)})
+    meta = {"format": FORMAT, "version": VERSION, "config": model.cfg.to_dict(),
+            "has_training_branch": include_training and model.reconstructor is not None}
+    if metadata:
+        meta["metadata"] = metadata
+    (d / CONFIG_FILE).write_text(json.dumps(meta, indent=2, sort_keys=True))
+    tokenizer.save(d / TOKENIZER_FILE)
+    return d
+
+
+def read_config(directory: str | Path) -> VLDriveConfig:
+    path = Path(directory) / CONFIG_FILE
+    if not path.is_file():
+        raise FileNotFoundError(f"checkpoint: {path} not found")
+    meta = json.loads(path.read_text())
+    if meta.get("format") != FORMAT:
+        raise ConfigError(f"format: {path} is not a {FORMAT} config")
+    if meta.get("version") != VERSION:
+        raise ConfigError(f"version: unsupported checkpoint version {meta.get('version')!r}")
+    return VLDriveConfig.from_dict(meta["config"])
+
+
+def load_checkpoint(directory: str | Path, dtype: str | torch.dtype = "fp32",
+                    with_reconstruction: bool = False,
+                    ) -> tuple[VLDrive, InstructionTokenizer]:
+    """→ (model in eval mode, tokenizer). Strict: every serving key must be present, no
+    unknown key is accepted; training-only keys are skipped unless with_reconstruction."""
+    d = Path(directory)
+    cfg = read_config(d)
+    model = VLDrive(cfg, with_reconstruction=with_reconstruction)
+    want = model.state_dict()
+    got: dict[str, torch.Tensor] = {}
+    with safe_open(str(d / WEIGHTS_FILE), framework="pt") as f:
+        for k in f.keys():
+            if k.startswith(TRAINING_ONLY_PREFIXES) and not with_reconstruction:
+                continue        # never materialise the training branch for serving
+            if k not in want:
+                raise ValueError(f"weights: unexpected key {k!r}")
+            t = f.get_tensor(k)
+            if tuple(t.shape) != tuple(want[k].shape):
+                raise ValueError(f"weights: {k!r} has shape {tuple(t.shape)}, "
+                                 f"expected {tuple(want[k].shape)}")
+            got[k] = t
+    missing = [k for k in want if k not in got]
+    if missing:
+        raise ValueError(f"weights: missing key {missing[0]!r} ({len(missing)} missing)")
+    model.load_state_dict(got, strict=True)
+    model = model.to(parse_dtype(dtype)).eval()
+    tok = InstructionTokenizer.load(d / TOKENIZER_FILE)
+    if tok.vocab_size > cfg.lm.vocab_size:
+        raise ValueError(f"tokenizer: vocab {tok.vocab_size} exceeds lm.vocab_size "
+                         f"{cfg.lm.vocab_size}")
+    return model, tok
+
+
+# ---------------------------------------------------------------- HF LLaMA-family import
+
+def hf_llama_config(hf: dict) -> LMConfig:
+    """HF LlamaConfig dict → LMConfig; refuses what this LM does not implement."""
+    act = hf.get("hidden_act", "silu")
+    if act != "silu":
+        raise ConfigError(f"hidden_act: only silu (SwiGLU) is supported, got {act!r}")
+    if hf.get("rope_scaling"):
+        raise ConfigError(f"rope_scaling: not supported, got {hf['rope_scaling']!r}")
+    if hf.get("attention_bias") or hf.get("mlp_bias"):
+        raise ConfigError("attention_bias: biased projections are not supported")
+    heads = hf["num_attention_heads"]
+    if hf.get("head_dim") not in (None, hf["hidden_size"] // heads):
+        raise ConfigError(f"head_dim: {hf['head_dim']} != hidden_size / num_attention_heads")
+    return LMConfig(vocab_size=hf["vocab_size"], hidden=hf["hidden_size"],
+                    n_layers=hf["num_hidden_layers"], n_heads=heads,
+                    n_kv_heads=hf.get("num_key_value_heads") or heads,
+                    ffn_dim=hf["intermediate_size"],
+                    rope_theta=float(hf.get("rope_theta", 10000.0)),
+                    norm_eps=float(hf.get("rms_norm_eps", 1e-6)))
+
+
+def _hf_weight_files(d: Path) -> list[Path]:
+    single = d / "model.safetensors"
+    if single.is_file():
+        return [single]
+    index = d / "model.safetensors.index.json"
+    if index.is_file():
+        shards = sorted(set(json.loads(index.read_text())["weight_map"].values()))
+        return [d / s for s in shards]
+    raise FileNotFoundError(f"checkpoint: no model.safetensors(.index.json) in {d} "
+                            "(pickled .bin weights are refused)")
+
+
+def import_hf_llama(directory: str | Path) -> tuple[LMConfig, dict[str, torch.Tensor]]:
+    """HF LLaMA-family directory → (LMConfig, LiteLM state dict).
+
+    Keys `model.X` map to `X`; `lm_head.weight` (the unused output head: VLDrive reads hidden
+    states, not logits) and rotary buffers are dropped. Anything else unknown is an error.
+    """
+    d = Path(directory)
+    cfg = hf_llama_config(json.loads((d / "config.json").read_text()))
+    cfg.validate()
+    sd: dict[str, torch.Tensor] = {}
+    for path in _hf_weight_files(d):
+        with safe_open(str(path), framework="pt") as f:
+            for k in f.keys():
+                if k == "lm_head.weight" or k.endswith("rotary_emb.inv_freq"):
+                    continue
+                if not k.startswith("model."):
+                    raise ValueError(f"weights: unexpected key {k!r} in {path.name}")
+                sd[k[len("model."):]] = f.get_tensor(k)
+    return cfg, sd
+
+
+def vldrive_with_hf_llama(base: VLDriveConfig, directory: str | Path) -> VLDrive:
+    """A VLDrive whose LM is the HF model in `directory` (other parts freshly initialised)."""
+    lm_cfg, sd = import_hf_llama(directory)
+    lm_cfg.attention = base.lm.attention
+    lm_cfg.max_text_tokens = base.lm.max_text_tokens
+    model = VLDrive(base.replace(lm=lm_cfg))
+    missing, unexpected = model.lm.load_state_dict(sd, strict=False)
+    if missing or unexpected:
+        raise ValueError(f"weights: missing {missing[:3]} unexpected {unexpected[:3]}")
+    return model

@@ -1,0 +1,59 @@
+"""Training objective: L = L1(waypoints) + 0.2·CE(end) + λ1·L_prun + λ2·L_rec.
+
+L_prun = (R − mean_j M_j)², averaged over frames (eq. loss_prun).
+L_rec  = Σ_j (1 − M_j)·‖F_j − F̂_j‖² / (N·C), averaged over frames: the paper's sum over pruned
+tokens, normalised by the token and channel counts so its scale does not depend on N or C.
+Only LM frames carry waypoint/end targets; every frame carries the connector losses.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+
+from .config import VLDriveConfig
+from .model import ClipOutput
+
+
+@dataclass
+class LossTerms:
+    total: torch.Tensor
+    waypoint: torch.Tensor
+    end: torch.Tensor
+    prun: torch.Tensor
+    rec: torch.Tensor
+
+    def as_floats(self) -> dict[str, float]:
+        return {k: float(getattr(self, k).detach()) for k in ("total", "waypoint", "end", "prun",
+                                                                  "rec")}
+
+
+def vldrive_loss(out: ClipOutput, waypoints: torch.Tensor, end_labels: torch.Tensor,
+                 cfg: VLDriveConfig, frame_valid: torch.Tensor | None = None) -> LossTerms:
+    """waypoints (B, T, K, 2) targets in the model frame; end_labels (B, T) long in {0, 1};
+    frame_valid (B, T) bool marks real (non-padding) frames (default all)."""
+    lw = cfg.loss
+    B, T = end_labels.shape
+    if frame_valid is None:
+        frame_valid = torch.ones(B, T, dtype=torch.bool, device=end_labels.device)
+    sup = out.lm_frames & frame_valid                                   # (B, T)
+    nsup = sup.sum().clamp(min=1)
+    l1 = (out.waypoints.float() - waypoints.float()).abs().mean(dim=(-1, -2))   # (B, T)
+    wp_loss = (l1 * sup).sum() / nsup
+    ce = F.cross_entropy(out.end_logits.float().reshape(-1, 2), end_labels.reshape(-1),
+                         reduction="none").reshape(B, T)
+    end_loss = (ce * sup).sum() / nsup
+
+    nval = frame_valid.sum().clamp(min=1)
+    keep = out.keep.float()                                             # (B, T, N)
+    prun = ((cfg.pruning.keep_ratio - keep.mean(-1)) ** 2 * frame_valid).sum() / nval
+    if out.reconstruction is not None:
+        err = (out.feats.float() - out.reconstruction.float()).pow(2).mean(-1)  # (B, T, N)
+        rec = ((1.0 - keep) * err).mean(-1)                            # (B, T)
+        rec = (rec * frame_valid).sum() / nval
+    else:
+        rec = keep.new_zeros(())
+    total = (lw.waypoint_weight * wp_loss + lw.end_weight * end_loss + lw.prun_weight * prun
+             + lw.rec_weight * rec)
+    return LossTerms(total, wp_loss, end_loss, prun, rec)
