@@ -1,6 +1,6 @@
-"""`vldrive` command line: `info` (parameter counts on the meta device) and `smoke` (a timed
-closed chain of real model steps on synthetic sensors: encoder → CCDP → MEFA → LM → heads →
-PID controller)."""
+"""`vldrive` command line: `serve` (the policy server), `info` (parameter counts on the meta
+device) and `smoke` (timed model steps on synthetic sensors: encoder → CCDP → MEFA → LM →
+heads → PID controller)."""
 from __future__ import annotations
 
 import argparse
@@ -111,9 +111,20 @@ def cmd_smoke(args) -> int:
     return 0
 
 
+def cmd_serve(args) -> int:
+    from service.server import serve
+    from service.settings import ServerSettings
+
+    return serve(ServerSettings.from_args(args))
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="vldrive", description=__doc__)
     sub = p.add_subparsers(dest="cmd", required=True)
+    pv = sub.add_parser("serve", help="the policy server: REST and gRPC over one engine "
+                                      "(flags override VLDRIVE_* environment variables)")
+    from service.settings import ServerSettings
+    ServerSettings.add_arguments(pv)
     pi = sub.add_parser("info", help="parameter count per component (meta device)")
     pi.add_argument("--preset", default="vldrive-small")
     pi.add_argument("--json", action="store_true")
@@ -127,7 +138,7 @@ def main(argv: list[str] | None = None) -> int:
     ps.add_argument("--instruction", default="Turn left at the next intersection.")
     args = p.parse_args(argv)
     try:
-        return {"info": cmd_info, "smoke": cmd_smoke}[args.cmd](args)
+        return {"info": cmd_info, "smoke": cmd_smoke, "serve": cmd_serve}[args.cmd](args)
     except (ValueError, FileNotFoundError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

@@ -189,6 +189,32 @@ class LossConfig:
 
 
 @dataclass
+class SensorConfig:
+    """What a client sends and how the server pre-processes it (LMDrive's agent pipeline).
+
+    Front: native W×H → resize so the short side is `front_resize` → centre crop
+    encoder.front_size. Left/right/rear: native → resize to `side_resize` → centre crop
+    encoder.side_size. Centre view: a centre crop of encoder.side_size from the NATIVE front
+    image (no resize). LiDAR: float32 (x, y, z, intensity) in the model's LiDAR frame; points
+    within ±ego_box m of the ego removed; more than encoder.max_points subsampled.
+    The defaults are LMDrive's (800×600 front, 400×300 sides).
+    """
+    front_width: int = 800
+    front_height: int = 600
+    front_resize: int = 256
+    side_width: int = 400
+    side_height: int = 300
+    side_resize: int = 146
+    ego_box: float = 1.2
+
+    def validate(self, prefix: str = "sensors") -> None:
+        for name in ("front_width", "front_height", "front_resize", "side_width",
+                     "side_height", "side_resize"):
+            _positive_int(getattr(self, name), f"{prefix}.{name}")
+        _require(self.ego_box >= 0, f"{prefix}.ego_box", "must be >= 0")
+
+
+@dataclass
 class VLDriveConfig:
     name: str = "custom"
     encoder: EncoderConfig = field(default_factory=EncoderConfig)
@@ -197,6 +223,7 @@ class VLDriveConfig:
     lm: LMConfig = field(default_factory=LMConfig)
     heads: HeadsConfig = field(default_factory=HeadsConfig)
     loss: LossConfig = field(default_factory=LossConfig)
+    sensors: SensorConfig = field(default_factory=SensorConfig)
     frame_window: int = 40           # LM frames visible to a visual query (incl. its own)
     lm_frame_stride: int = 2         # LM commits every 2nd frame (0.2 s at 10 Hz)
     end_threshold: float = 0.75      # P(end) above this clears the frame cache
@@ -208,6 +235,14 @@ class VLDriveConfig:
         self.lm.validate()
         self.heads.validate()
         self.loss.validate()
+        self.sensors.validate()
+        sn, e = self.sensors, self.encoder
+        _require(min(sn.front_width, sn.front_height) >= sn.front_resize >= e.front_size,
+                 "sensors.front_resize", f"{sn.front_resize} must lie between encoder.front_size "
+                 f"{e.front_size} and the front image's short side")
+        _require(min(sn.side_width, sn.side_height) >= sn.side_resize >= e.side_size,
+                 "sensors.side_resize", f"{sn.side_resize} must lie between encoder.side_size "
+                 f"{e.side_size} and the side images' short side")
         _positive_int(self.frame_window, "frame_window")
         _positive_int(self.lm_frame_stride, "lm_frame_stride")
         _require(0.0 < self.end_threshold < 1.0, "end_threshold",
@@ -229,7 +264,8 @@ class VLDriveConfig:
     @classmethod
     def from_dict(cls, d: dict) -> "VLDriveConfig":
         sub = {"encoder": EncoderConfig, "pruning": PruningConfig, "mefa": MEFAConfig,
-               "lm": LMConfig, "heads": HeadsConfig, "loss": LossConfig}
+               "lm": LMConfig, "heads": HeadsConfig, "loss": LossConfig,
+               "sensors": SensorConfig}
         known = {f.name for f in fields(cls)}
         unknown = sorted(set(d) - known)
         if unknown:
@@ -274,6 +310,8 @@ def _tiny() -> VLDriveConfig:
                         qformer_heads=4, qformer_ffn_dim=96),
         lm=LMConfig(vocab_size=512, hidden=64, n_layers=2, n_heads=4, n_kv_heads=2, ffn_dim=128,
                     max_text_tokens=128),
+        sensors=SensorConfig(front_width=200, front_height=150, front_resize=73, side_width=100,
+                             side_height=75, side_resize=37),
         frame_window=40, lm_frame_stride=2,
     )
 
@@ -293,6 +331,8 @@ def _small() -> VLDriveConfig:
                         qformer_heads=4, qformer_ffn_dim=512),
         lm=LMConfig(vocab_size=512, hidden=512, n_layers=4, n_heads=8, n_kv_heads=2,
                     ffn_dim=1376, max_text_tokens=256),
+        sensors=SensorConfig(front_width=400, front_height=300, front_resize=146, side_width=200,
+                             side_height=150, side_resize=73),
         frame_window=40, lm_frame_stride=2,
     )
 
@@ -333,15 +373,26 @@ PRESETS = {
 CAMERA_VIEWS = ("front", "left", "right", "rear")     # what a client sends
 ENCODER_VIEWS = ("front", "left", "right", "center", "rear")  # what the encoder sees
 
+
 def sensor_spec(cfg: VLDriveConfig) -> dict:
     """What a client must send for this model (the server publishes it at GET /v1/model)."""
-    e = cfg.encoder
+    e, sn = cfg.encoder, cfg.sensors
+    side = {"width": sn.side_width, "height": sn.side_height, "channels": 3,
+            "resize_short_side": sn.side_resize, "crop": e.side_size}
     return {
-        "cameras": {"front": [e.front_size, e.front_size], "left": [e.side_size, e.side_size],
-                    "right": [e.side_size, e.side_size], "rear": [e.side_size, e.side_size]},
-        "center_crop": e.side_size,
-        "lidar": {"format": "float32le[N,4] (x, y, z, intensity)", "max_points": e.max_points,
+        "cameras": {
+            "front": {"width": sn.front_width, "height": sn.front_height, "channels": 3,
+                      "resize_short_side": sn.front_resize, "crop": e.front_size},
+            "left": dict(side), "right": dict(side), "rear": dict(side),
+        },
+        "center_crop": {"from": "front", "size": e.side_size, "resize": False},
+        "image_formats": ["jpeg", "png", "raw_uint8_hwc"],
+        "normalisation": {"mean": [0.485, 0.456, 0.406], "std": [0.229, 0.224, 0.225]},
+        "lidar": {"format": "float32 little-endian, N x 4 (x, y, z, intensity)",
+                  "frame": "LMDrive model LiDAR frame (after the agent's -90 degree rotation)",
+                  "max_points": e.max_points, "ego_box_m": sn.ego_box,
                   "x_range": list(e.lidar_x_range), "y_range": list(e.lidar_y_range)},
+        "speed": "m/s, finite, >= 0",
         "tokens_per_frame": e.n_tokens,
         "token_dim": e.d_model,
     }

@@ -1,0 +1,1 @@
+"""The VLDrive policy server: one engine, a session store, REST and gRPC transports."""

@@ -1,0 +1,429 @@
+"""The engine: the only code that calls the model.
+
+Transports call the public methods here (create / get / close a session, set an instruction,
+add a notice, step). Validation and sensor decoding happen in the caller's thread, before any
+session is touched; work then goes onto one bounded queue. A single worker thread owns the
+model: it gathers pending steps of different sessions into one batch (up to `max_batch`,
+waiting at most `max_wait_ms` for more), drops steps whose deadline passed before they could
+start, runs encoder → CCDP → MEFA → LM step → heads batched with ragged kept counts, then each
+vehicle's PID controller, and resolves the callers' futures.
+
+A session has at most one operation in flight (SessionStore.acquire); a rejected request never
+reaches the worker, so it leaves the session exactly as it was. A client that goes away
+mid-step changes nothing: the step completes or is dropped as a whole, and the next frame must
+carry a larger frame index either way.
+"""
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections import deque
+from concurrent.futures import Future
+from dataclasses import dataclass, field
+
+import torch
+
+from vldrive.control import Controller
+from vldrive.model import VLDrive
+from vldrive.synthetic import synthetic_sensors
+from vldrive.tokenizer import InstructionTokenizer
+
+from .codec import FrameInput, SensorCodec
+from .errors import Code, ServiceError, invalid
+from .metrics import Metrics
+from .sessions import Session, SessionStore
+from .settings import ServerSettings
+
+log = logging.getLogger("vldrive.engine")
+
+
+@dataclass
+class StepInput:
+    frame_index: int
+    timestamp: float
+    frame: FrameInput
+    instruction: bytes | str | None = None
+    notice: bytes | str | None = None
+    deadline_ms: float = 0.0
+
+
+@dataclass
+class StepOutcome:
+    session_id: str
+    frame_index: int
+    waypoints: list[tuple[float, float]]
+    steer: float
+    throttle: float
+    brake: bool
+    end_probability: float
+    end_fired: bool
+    kept_tokens: int
+    committed: bool
+    batch_size: int
+    queue_ms: float
+    model_ms: float
+    total_ms: float
+
+    def to_dict(self) -> dict:
+        return {
+            "session_id": self.session_id, "frame_index": self.frame_index,
+            "waypoints": [{"x": x, "y": y} for x, y in self.waypoints],
+            "steer": self.steer, "throttle": self.throttle, "brake": self.brake,
+            "end_probability": self.end_probability, "end_fired": self.end_fired,
+            "kept_tokens": self.kept_tokens, "committed": self.committed,
+            "batch_size": self.batch_size,
+            "timings": {"queue_ms": self.queue_ms, "model_ms": self.model_ms,
+                        "total_ms": self.total_ms},
+        }
+
+
+@dataclass
+class _StepJob:
+    session: Session
+    frame: dict
+    speed: float
+    frame_index: int
+    instruction: tuple[str, list[int]] | None
+    notice: tuple[str, list[int]] | None
+    received: float
+    deadline: float
+    future: Future = field(default_factory=Future)
+    enqueued: float = 0.0
+
+
+@dataclass
+class _TextJob:
+    session: Session
+    kind: str                    # "instruction" | "notice"
+    text: str
+    ids: list[int]
+    future: Future = field(default_factory=Future)
+
+
+class Engine:
+    def __init__(self, model: VLDrive, tokenizer: InstructionTokenizer,
+                 settings: ServerSettings, metrics: Metrics | None = None, clock=time.monotonic):
+        self.model = model.eval()
+        self.tokenizer = tokenizer
+        self.settings = settings
+        self.metrics = metrics or Metrics()
+        self.clock = clock
+        self.codec = SensorCodec(model.cfg)
+        self.store = SessionStore(settings.max_sessions, settings.session_ttl_s, clock=clock,
+                                  on_expire=self.metrics.evictions.inc)
+        self._queue: deque = deque()
+        self._cond = threading.Condition()
+        self._stop = False
+        self._inflight = 0
+        self.ready = threading.Event()
+        self._thread: threading.Thread | None = None
+        self.max_text_tokens = model.cfg.lm.max_text_tokens
+
+    # ------------------------------------------------------------------ lifecycle
+    def start(self) -> "Engine":
+        self._thread = threading.Thread(target=self._run, name="vldrive-engine", daemon=True)
+        self._thread.start()
+        return self
+
+    def stop(self, timeout: float = 10.0) -> None:
+        with self._cond:
+            self._stop = True
+            self._cond.notify_all()
+        if self._thread is not None:
+            self._thread.join(timeout)
+
+    def drain(self, timeout: float) -> bool:
+        """Refuse new sessions and new work; wait for queued and in-flight work to finish."""
+        self.store.accepting = False
+        self.ready.clear()
+        end = time.monotonic() + timeout
+        while time.monotonic() < end:
+            with self._cond:
+                if not self._queue and self._inflight == 0:
+                    return True
+            time.sleep(0.01)
+        return False
+
+    @property
+    def draining(self) -> bool:
+        return not self.store.accepting
+
+    # ------------------------------------------------------------------ validation helpers
+    def _text(self, raw, field: str, base: int = 0) -> tuple[str, list[int]]:
+        try:
+            ids = self.tokenizer.validate_text(raw, field, self.max_text_tokens)
+        except ValueError as e:
+            raise ServiceError(Code.INVALID_ARGUMENT, str(e), field=field) from None
+        if base + len(ids) > self.max_text_tokens:
+            raise invalid(field, f"{base + len(ids)} text tokens in this session would exceed "
+                                 f"the limit of {self.max_text_tokens}")
+        text = raw.decode("utf-8") if isinstance(raw, (bytes, bytearray)) else raw
+        return text, ids
+
+    def _options(self, frame_window: int | None, stride: int | None) -> tuple[int, int]:
+        cfg, st = self.model.cfg, self.settings
+        w = frame_window or min(cfg.frame_window, st.max_frame_window)
+        s = stride or cfg.lm_frame_stride
+        if not 1 <= w <= st.max_frame_window:
+            raise invalid("options.frame_window",
+                          f"must be between 1 and {st.max_frame_window}, got {w}")
+        if not 1 <= s <= st.max_lm_frame_stride:
+            raise invalid("options.lm_frame_stride",
+                          f"must be between 1 and {st.max_lm_frame_stride}, got {s}")
+        return w, s
+
+    def _submit(self, job) -> Future:
+        with self._cond:
+            if self._stop:
+                raise ServiceError(Code.UNAVAILABLE, "server: shutting down")
+            if len(self._queue) >= self.settings.queue_size:
+                self.metrics.rejections.labels("queue_full").inc()
+                raise ServiceError(Code.RESOURCE_EXHAUSTED,
+                                   f"queue: full ({self.settings.queue_size} pending steps)",
+                                   retry_after_s=max(0.05, self.settings.max_wait_ms / 1000))
+            job_enq = self.clock()
+            if isinstance(job, _StepJob):
+                job.enqueued = job_enq
+            self._queue.append(job)
+            self.metrics.queue_depth.set(len(self._queue))
+            self._cond.notify()
+        return job.future
+
+    # ------------------------------------------------------------------ public API
+    def create_session(self, owner: str | None, vehicle_id: str = "",
+                       instruction: bytes | str | None = None, frame_window: int | None = None,
+                       lm_frame_stride: int | None = None) -> dict:
+        if self.draining:
+            raise ServiceError(Code.UNAVAILABLE, "server: draining, not accepting new sessions")
+        if instruction in (None, b"", ""):
+            text, ids = "", []
+        else:
+            text, ids = self._text(instruction, "instruction")
+        if len(vehicle_id) > 128:
+            raise invalid("vehicle_id", f"at most 128 characters, got {len(vehicle_id)}")
+        w, s = self._options(frame_window, lm_frame_stride)
+
+        def make(sid: str, now: float) -> Session:
+            return Session(sid, owner, vehicle_id, self.model.new_state(w, s), Controller(),
+                           w, s, seed=int.from_bytes(sid.encode()[:8], "little"),
+                           created=now, last_used=now, busy=True)
+
+        sess = self.store.add(make)
+        self.metrics.live_sessions.set(len(self.store))
+        try:
+            self._submit(_TextJob(sess, "instruction", text, ids)).result()
+        except BaseException:
+            self.store.release(sess)
+            self.store.close(sess.id, owner)
+            self.metrics.live_sessions.set(len(self.store))
+            raise
+        self.store.release(sess)
+        log.info("session created id=%s vehicle=%r window=%d stride=%d instruction=%r",
+                 sess.id, vehicle_id, w, s, text)
+        return sess.summary(self.clock())
+
+    def get_session(self, session_id: str, owner: str | None) -> dict:
+        return self.store.get(session_id, owner).summary(self.clock())
+
+    def close_session(self, session_id: str, owner: str | None) -> dict:
+        s = self.store.close(session_id, owner)
+        self.metrics.live_sessions.set(len(self.store))
+        log.info("session closed id=%s frames=%d", s.id, s.state.frames_seen)
+        return {"session_id": s.id, "closed": True}
+
+    def _text_op(self, session_id: str, owner: str | None, kind: str, raw) -> dict:
+        sess = self.store.acquire(session_id, owner)
+        try:
+            base = sess.state.text.length if kind == "notice" else 0
+            text, ids = self._text(raw, kind, base)
+            self._submit(_TextJob(sess, kind, text, ids)).result()
+        finally:
+            self.store.release(sess)
+        log.info("session %s id=%s text=%r", kind, sess.id, text)
+        return sess.summary(self.clock())
+
+    def set_instruction(self, session_id: str, owner: str | None, instruction) -> dict:
+        return self._text_op(session_id, owner, "instruction", instruction)
+
+    def add_notice(self, session_id: str, owner: str | None, notice) -> dict:
+        return self._text_op(session_id, owner, "notice", notice)
+
+    def step(self, session_id: str, owner: str | None, inp: StepInput) -> Future:
+        """Validate and enqueue one frame; the future resolves to a StepOutcome (or raises a
+        ServiceError). Every rejection here happens before the session is touched."""
+        received = self.clock()
+        sess = self.store.acquire(session_id, owner)
+        try:
+            if inp.frame_index <= sess.last_frame_index:
+                raise ServiceError(Code.FAILED_PRECONDITION,
+                                   f"frame_index: {inp.frame_index} is not greater than the last "
+                                   f"frame index {sess.last_frame_index}", field="frame_index")
+            instr = (None if inp.instruction is None
+                     else self._text(inp.instruction, "instruction"))
+            base = len(instr[1]) if instr else sess.state.text.length
+            notice = None if inp.notice is None else self._text(inp.notice, "notice", base)
+            seed = (sess.seed * 1_000_003 + inp.frame_index) & 0xFFFFFFFF
+            frame = self.codec.decode(inp.frame, seed=seed)
+            deadline_ms = inp.deadline_ms if inp.deadline_ms > 0 else self.settings.deadline_ms
+            job = _StepJob(sess, frame, float(inp.frame.speed), inp.frame_index, instr, notice,
+                           received, received + deadline_ms / 1000.0)
+            fut = self._submit(job)
+        except BaseException:
+            self.store.release(sess)
+            raise
+        fut.add_done_callback(lambda _f: self.store.release(sess))
+        return fut
+
+    # ------------------------------------------------------------------ worker
+    def _run(self) -> None:
+        torch.set_num_threads(self.settings.resolved_threads())
+        try:
+            if self.settings.warmup:
+                self._warmup()
+        except Exception:
+            log.exception("warm-up failed")
+        self.ready.set()
+        log.info("engine ready: %s dtype=%s threads=%d max_batch=%d", self.model.cfg.name,
+                 self.model.dtype, torch.get_num_threads(), self.settings.max_batch)
+        while True:
+            with self._cond:
+                while not self._queue and not self._stop:
+                    self._cond.wait()
+                if self._stop and not self._queue:
+                    return
+                first = self._queue.popleft()
+                self._inflight += 1
+            try:
+                if isinstance(first, _TextJob):
+                    self._run_text(first)
+                    continue
+                batch = [first]
+                end = time.monotonic() + self.settings.max_wait_ms / 1000.0
+                with self._cond:
+                    while len(batch) < self.settings.max_batch:
+                        if self._queue:
+                            if isinstance(self._queue[0], _TextJob):
+                                break             # keep queue order: text ops run next
+                            batch.append(self._queue.popleft())
+                            self._inflight += 1
+                            continue
+                        left = end - time.monotonic()
+                        if left <= 0 or self._stop:
+                            break
+                        self._cond.wait(left)
+                    self.metrics.queue_depth.set(len(self._queue))
+                self._run_batch(batch)
+            finally:
+                with self._cond:
+                    self._inflight = 0
+
+    def _warmup(self) -> None:
+        with torch.inference_mode():
+            x = synthetic_sensors(self.model.cfg.encoder, 1, speed=1.0, points=1000)
+            for _ in range(2):
+                st = self.model.new_state()
+                self.model.set_instruction(st, self.tokenizer.encode("Follow the road."))
+                self.model.step([st], self.model.encode(x))
+
+    def _run_text(self, job: _TextJob) -> None:
+        try:
+            with torch.inference_mode():
+                sess = job.session
+                if job.kind == "instruction":
+                    self.model.set_instruction(sess.state, job.ids)
+                    sess.instruction = job.text
+                    sess.notices = []
+                else:
+                    self.model.add_notice(sess.state, job.ids)
+                    sess.notices.append(job.text)
+            job.future.set_result(None)
+        except Exception as e:       # a bug, not bad input: inputs were validated
+            log.exception("text job failed")
+            job.future.set_exception(ServiceError(Code.INTERNAL, f"internal error: {e}"))
+
+    def _run_batch(self, jobs: list[_StepJob]) -> None:
+        start = self.clock()
+        live = []
+        for j in jobs:
+            if start > j.deadline:
+                waited = (start - j.received) * 1000
+                self.metrics.rejections.labels("deadline").inc()
+                j.future.set_exception(ServiceError(
+                    Code.DEADLINE_EXCEEDED,
+                    f"deadline_ms: step could not start before its deadline "
+                    f"(waited {waited:.0f} ms)", field="deadline_ms"))
+            else:
+                live.append(j)
+        if not live:
+            return
+        try:
+            with torch.inference_mode():
+                feats = self.model.encode(self.codec.collate([j.frame for j in live]))
+                for j in live:
+                    if j.instruction is not None:
+                        self.model.set_instruction(j.session.state, j.instruction[1])
+                    if j.notice is not None:
+                        self.model.add_notice(j.session.state, j.notice[1])
+                results = self.model.step([j.session.state for j in live], feats)
+            outcomes = []
+            for j, r in zip(live, results):
+                ctrl = j.session.controller.copy()     # commit the PID windows only on success
+                c = ctrl.step(r.waypoints.numpy(), j.speed)
+                outcomes.append((j, r, c, ctrl))
+        except Exception as e:
+            log.exception("batch failed")
+            for j in live:
+                j.future.set_exception(ServiceError(Code.INTERNAL, f"internal error: {e}"))
+            return
+        done = self.clock()
+        model_ms = (done - start) * 1000
+        self.metrics.batch_size.observe(len(live))
+        self.metrics.model_ms.observe(model_ms)
+        for j, r, c, ctrl in outcomes:
+            s = j.session
+            s.controller = ctrl
+            if j.instruction is not None:
+                s.instruction, s.notices = j.instruction[0], []
+            if j.notice is not None:
+                s.notices.append(j.notice[0])
+            if r.end_fired:
+                s.notices = []
+            s.last_frame_index = j.frame_index
+            queue_ms = (start - j.enqueued) * 1000
+            total_ms = (done - j.received) * 1000
+            self.metrics.queue_ms.observe(queue_ms)
+            self.metrics.total_ms.observe(total_ms)
+            out = StepOutcome(
+                s.id, j.frame_index, [(float(x), float(y)) for x, y in r.waypoints.tolist()],
+                float(c.steer), float(c.throttle), bool(c.brake), r.end_prob, r.end_fired,
+                r.kept_tokens, r.committed, len(live), round(queue_ms, 3), round(model_ms, 3),
+                round(total_ms, 3))
+            log.debug("step session=%s frame=%d kept=%d steer=%.3f throttle=%.3f brake=%d "
+                      "batch=%d queue_ms=%.1f model_ms=%.1f", s.id, j.frame_index,
+                      r.kept_tokens, c.steer, c.throttle, c.brake, len(live), queue_ms, model_ms)
+            j.future.set_result(out)
+
+
+def model_info(engine: Engine) -> dict:
+    """What GET /v1/model and GetModel publish: preset, sensor spec, limits."""
+    from vldrive.config import sensor_spec
+
+    m, s = engine.model, engine.settings
+    return {
+        "preset": m.cfg.name,
+        "dtype": "bf16" if m.dtype == torch.bfloat16 else "fp32",
+        "checkpoint": s.checkpoint,
+        "parameters": sum(p.numel() for p in m.parameters()),
+        "sensor_spec": sensor_spec(m.cfg),
+        "limits": {
+            "max_sessions": s.max_sessions, "session_ttl_s": s.session_ttl_s,
+            "max_batch": s.max_batch, "queue_size": s.queue_size,
+            "default_deadline_ms": s.deadline_ms, "max_body_bytes": s.max_body_bytes,
+            "max_frame_window": s.max_frame_window, "max_lm_frame_stride": s.max_lm_frame_stride,
+            "max_text_tokens": m.cfg.lm.max_text_tokens,
+            "default_frame_window": min(m.cfg.frame_window, s.max_frame_window),
+            "default_lm_frame_stride": m.cfg.lm_frame_stride,
+            "end_threshold": m.cfg.end_threshold,
+        },
+    }

@@ -1,0 +1,92 @@
+"""`vldrive serve`: one process, one engine, one session store, REST and gRPC side by side.
+
+SIGTERM / SIGINT drain: readiness goes false (REST /readyz 503, gRPC health NOT_SERVING), new
+sessions are refused, queued and in-flight steps finish, then both servers stop and the
+process exits 0. A second signal exits at once.
+"""
+from __future__ import annotations
+
+import logging
+import threading
+
+import torch
+import uvicorn
+
+from vldrive.checkpoint import load_checkpoint, parse_dtype
+from vldrive.config import VLDriveConfig
+from vldrive.model import VLDrive
+from vldrive.tokenizer import default_tokenizer
+
+from .engine import Engine
+from .grpc_server import build_server, set_serving
+from .metrics import Metrics
+from .rest import create_app
+from .settings import ServerSettings
+
+log = logging.getLogger("vldrive.server")
+
+
+def load_model(s: ServerSettings):
+    if s.checkpoint:
+        model, tok = load_checkpoint(s.checkpoint, dtype=s.dtype)
+        log.info("loaded checkpoint %s (%s, %s)", s.checkpoint, model.cfg.name, s.dtype)
+    else:
+        torch.manual_seed(s.seed)
+        model = VLDrive(VLDriveConfig.from_name(s.preset)).to(parse_dtype(s.dtype)).eval()
+        tok = default_tokenizer()
+        log.warning("no checkpoint given: %s with RANDOM weights (seed %d)", s.preset, s.seed)
+    return model, tok
+
+
+def build_engine(s: ServerSettings) -> Engine:
+    model, tok = load_model(s)
+    return Engine(model, tok, s, Metrics())
+
+
+class _DrainingServer(uvicorn.Server):
+    def __init__(self, config, on_signal):
+        super().__init__(config)
+        self._on_signal = on_signal
+        self._signalled = False
+
+    def handle_exit(self, sig, frame):
+        if self._signalled:                      # second signal: stop now
+            self.force_exit = True
+            self.should_exit = True
+            return
+        self._signalled = True
+        threading.Thread(target=self._on_signal, args=(self,), daemon=True).start()
+
+
+def serve(s: ServerSettings) -> int:
+    logging.basicConfig(level=getattr(logging, s.log_level.upper(), logging.INFO),
+                        format="%(asctime)s %(levelname)s %(name)s %(message)s")
+    engine = build_engine(s).start()
+    grpc_server = hs = None
+    if s.grpc_port:
+        grpc_server, port, hs = build_server(engine, f"{s.host}:{s.grpc_port}")
+        grpc_server.start()
+        log.info("gRPC listening on %s:%d", s.host, port)
+
+        def mark_ready():
+            engine.ready.wait()
+            if not engine.draining:
+                set_serving(hs, True)
+        threading.Thread(target=mark_ready, daemon=True).start()
+
+    def drain(server: _DrainingServer):
+        log.info("signal received: draining (timeout %.0f s)", s.drain_timeout_s)
+        if hs is not None:
+            set_serving(hs, False)
+        clean = engine.drain(s.drain_timeout_s)
+        log.info("drained%s; stopping", "" if clean else " (timeout)")
+        if grpc_server is not None:
+            grpc_server.stop(grace=2.0).wait(5.0)
+        server.should_exit = True
+
+    app = create_app(engine)
+    config = uvicorn.Config(app, host=s.host, port=s.http_port, log_level=s.log_level,
+                            access_log=False, timeout_graceful_shutdown=5)
+    _DrainingServer(config, drain).run()
+    engine.stop()
+    return 0

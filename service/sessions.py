@@ -1,0 +1,152 @@
+"""Session store: create / get / close, TTL expiry, a live-session limit, one op in flight.
+
+A session owns the vehicle's model state (memory bank, KV caches), its PID controller and the
+texts it was given. Only the engine's worker mutates `state` and `controller`; transports read
+summaries. `busy` enforces one step (or text change) in flight per session: a second one is
+rejected with ABORTED rather than interleaved.
+"""
+from __future__ import annotations
+
+import hashlib
+import secrets
+import threading
+import time
+from dataclasses import dataclass, field
+
+from vldrive.control import Controller
+from vldrive.state import SessionState
+
+from .errors import Code, ServiceError
+
+
+def owner_of(api_key: str | None) -> str | None:
+    """Sessions remember a digest of the key that created them, never the key itself."""
+    return None if api_key is None else hashlib.sha256(api_key.encode()).hexdigest()
+
+
+@dataclass
+class Session:
+    id: str
+    owner: str | None
+    vehicle_id: str
+    state: SessionState
+    controller: Controller
+    frame_window: int
+    lm_frame_stride: int
+    seed: int                                # LiDAR subsampling seed (with the frame index)
+    instruction: str = ""
+    notices: list[str] = field(default_factory=list)
+    created: float = 0.0
+    last_used: float = 0.0
+    last_frame_index: int = -1
+    busy: bool = False
+    closed: bool = False
+
+    def summary(self, now: float) -> dict:
+        st = self.state
+        return {
+            "session_id": self.id,
+            "vehicle_id": self.vehicle_id,
+            "instruction": self.instruction,
+            "notices": list(self.notices),
+            "frames_seen": st.frames_seen,
+            "last_frame_index": self.last_frame_index,
+            "cached_frames": st.vis.n_frames,
+            "cached_tokens": st.text.length + st.vis.n_tokens,
+            "memory_bytes": st.nbytes(),
+            "age_s": round(now - self.created, 3),
+            "idle_s": round(now - self.last_used, 3),
+            "options": {"frame_window": self.frame_window,
+                        "lm_frame_stride": self.lm_frame_stride},
+        }
+
+
+class SessionStore:
+    def __init__(self, max_sessions: int, ttl_s: float, clock=time.monotonic,
+                 on_expire=None):
+        self.max_sessions = max_sessions
+        self.ttl_s = ttl_s
+        self.clock = clock
+        self.on_expire = on_expire            # callback(n) for metrics
+        self._sessions: dict[str, Session] = {}
+        self._lock = threading.Lock()
+        self.accepting = True
+
+    def __len__(self) -> int:
+        return len(self._sessions)
+
+    def _sweep_locked(self, now: float) -> int:
+        dead = [s for s in self._sessions.values()
+                if not s.busy and now - s.last_used > self.ttl_s]
+        for s in dead:
+            s.closed = True
+            del self._sessions[s.id]
+        if dead and self.on_expire:
+            self.on_expire(len(dead))
+        return len(dead)
+
+    def sweep(self) -> int:
+        with self._lock:
+            return self._sweep_locked(self.clock())
+
+    def add(self, make_session) -> Session:
+        """make_session(session_id, now) → Session; inserted if there is room."""
+        with self._lock:
+            if not self.accepting:
+                raise ServiceError(Code.UNAVAILABLE, "server: draining, not accepting new sessions")
+            now = self.clock()
+            self._sweep_locked(now)
+            if len(self._sessions) >= self.max_sessions:
+                raise ServiceError(Code.RESOURCE_EXHAUSTED,
+                                   f"sessions: limit of {self.max_sessions} live sessions reached",
+                                   retry_after_s=1.0)
+            sid = secrets.token_urlsafe(18)       # 144 random bits: unguessable
+            s = make_session(sid, now)
+            self._sessions[sid] = s
+            return s
+
+    def get(self, session_id: str, owner: str | None) -> Session:
+        with self._lock:
+            now = self.clock()
+            s = self._sessions.get(session_id)
+            if s is not None and not s.busy and now - s.last_used > self.ttl_s:
+                self._sweep_locked(now)
+                s = None
+            # someone else's session looks exactly like a missing one
+            if s is None or s.owner != owner:
+                raise ServiceError(Code.NOT_FOUND, f"session_id: no session {session_id!r}",
+                                   field="session_id")
+            return s
+
+    def acquire(self, session_id: str, owner: str | None) -> Session:
+        """Get and mark busy (one operation in flight); release() when done."""
+        s = self.get(session_id, owner)
+        with self._lock:
+            if s.closed:
+                raise ServiceError(Code.NOT_FOUND, f"session_id: no session {session_id!r}",
+                                   field="session_id")
+            if s.busy:
+                raise ServiceError(Code.ABORTED,
+                                   "session_id: another request for this session is in flight")
+            s.busy = True
+            s.last_used = self.clock()
+            return s
+
+    def release(self, s: Session) -> None:
+        with self._lock:
+            s.busy = False
+            s.last_used = self.clock()
+
+    def close(self, session_id: str, owner: str | None) -> Session:
+        s = self.get(session_id, owner)
+        with self._lock:
+            if s.busy:
+                raise ServiceError(Code.ABORTED,
+                                   "session_id: a request for this session is in flight")
+            s.closed = True
+            self._sessions.pop(s.id, None)
+            return s
+
+    def all(self) -> list[Session]:
+        with self._lock:
+            return list(self._sessions.values())

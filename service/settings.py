@@ -1,0 +1,104 @@
+"""Server settings: one dataclass, filled from defaults, then VLDRIVE_* environment variables,
+then command-line flags (highest precedence)."""
+from __future__ import annotations
+
+import argparse
+import os
+from dataclasses import dataclass, fields
+
+
+@dataclass
+class ServerSettings:
+    preset: str = "vldrive-small"
+    checkpoint: str | None = None        # a checkpoint directory; overrides preset
+    dtype: str = "fp32"
+    host: str = "127.0.0.1"
+    http_port: int = 8000
+    grpc_port: int = 50051               # 0 disables gRPC
+    api_key: str | None = None           # bearer token / gRPC metadata; unset = open
+    max_sessions: int = 256
+    session_ttl_s: float = 300.0
+    max_batch: int = 32
+    max_wait_ms: float = 5.0             # how long the worker waits to fill a batch
+    queue_size: int = 256                # pending steps; beyond this: 429 / RESOURCE_EXHAUSTED
+    deadline_ms: float = 1000.0          # default step deadline (time to start the step)
+    max_body_bytes: int = 32 * 1024 * 1024
+    max_frame_window: int = 40           # per-session options are clamped to these limits
+    max_lm_frame_stride: int = 8
+    # torch intra-op threads for the engine worker. The server owns the machine by default;
+    # when a simulator shares it, use 1 (two busy processes × 2 threads collapse on 2 cores).
+    threads: int = 0                     # 0 = all cores
+    warmup: bool = True
+    seed: int = 0                        # random init of a preset without checkpoint
+    log_level: str = "info"
+    drain_timeout_s: float = 20.0
+
+    def resolved_threads(self) -> int:
+        return self.threads if self.threads > 0 else (os.cpu_count() or 1)
+
+    @classmethod
+    def from_env(cls, env=None, base: "ServerSettings | None" = None) -> "ServerSettings":
+        env = os.environ if env is None else env
+        s = base or cls()
+        for f in fields(cls):
+            key = f"VLDRIVE_{f.name.upper()}"
+            if key in env:
+                setattr(s, f.name, _parse(f, env[key], key))
+        return s
+
+    @staticmethod
+    def add_arguments(p: argparse.ArgumentParser) -> None:
+        for f in fields(ServerSettings):
+            flag = "--" + f.name.replace("_", "-")
+            if f.type in ("bool", bool):
+                p.add_argument(flag, dest=f.name, action=argparse.BooleanOptionalAction,
+                               default=None)
+            else:
+                p.add_argument(flag, dest=f.name, default=None, type=_caster(f))
+
+    @classmethod
+    def from_args(cls, ns: argparse.Namespace, env=None) -> "ServerSettings":
+        s = cls.from_env(env)
+        for f in fields(cls):
+            v = getattr(ns, f.name, None)
+            if v is not None:
+                setattr(s, f.name, v)
+        s.validate()
+        return s
+
+    def validate(self) -> "ServerSettings":
+        if self.dtype not in ("fp32", "bf16"):
+            raise ValueError(f"dtype: must be fp32 or bf16, got {self.dtype!r}")
+        for name in ("max_sessions", "max_batch", "queue_size", "max_frame_window",
+                     "max_lm_frame_stride", "max_body_bytes"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name}: must be >= 1, got {getattr(self, name)}")
+        for name in ("session_ttl_s", "deadline_ms"):
+            if getattr(self, name) <= 0:
+                raise ValueError(f"{name}: must be > 0, got {getattr(self, name)}")
+        if self.max_wait_ms < 0:
+            raise ValueError(f"max_wait_ms: must be >= 0, got {self.max_wait_ms}")
+        return self
+
+
+def _caster(f):
+    t = f.type if isinstance(f.type, str) else f.type.__name__
+    if "int" in t:
+        return int
+    if "float" in t:
+        return float
+    return str
+
+
+def _parse(f, raw: str, key: str):
+    t = f.type if isinstance(f.type, str) else f.type.__name__
+    if "bool" in t:
+        if raw.lower() in ("1", "true", "yes", "on"):
+            return True
+        if raw.lower() in ("0", "false", "no", "off"):
+            return False
+        raise ValueError(f"{key}: expected a boolean, got {raw!r}")
+    try:
+        return _caster(f)(raw) if raw != "" or "None" not in t else None
+    except ValueError:
+        raise ValueError(f"{key}: cannot parse {raw!r}") from None
