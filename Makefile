@@ -6,19 +6,24 @@ STAMP   := $(VENV)/.installed
 
 .PHONY: setup serve test bench clean
 
-$(STAMP): pyproject.toml
+$(STAMP): pyproject.toml protos/vldrive/v1/policy.proto
 	$(PY) -m venv $(VENV)
 	$(VPY) -m pip install -q --upgrade pip
 	# the CPU torch build lies on disk; any other spec would pull a multi-GB CUDA build
 	$(VPY) -m pip install -q torch==2.13.0
 	$(VPY) -m pip install -q -e '.[test]'
+	# gRPC code generation: protos/vldrive/v1/policy.proto → vldrive/v1/policy_pb2*.py
+	$(VPY) -c 'from vldrive.v1 import generate; generate()'
 	touch $(STAMP)
 
 setup: $(STAMP)
 
-# Until the server exists: a smoke run of the default model (a few real steps, timed).
+HTTP_PORT ?= 8000
+GRPC_PORT ?= 50051
+
+# The policy server (REST on HTTP_PORT, gRPC on GRPC_PORT) on the default model.
 serve: $(STAMP)
-	$(VPY) -m vldrive.cli smoke --preset vldrive-small
+	$(VPY) -m vldrive.cli serve --http-port $(HTTP_PORT) --grpc-port $(GRPC_PORT)
 
 test: $(STAMP)
 	$(VPY) -m pytest
