@@ -2,6 +2,8 @@
 #
 #   docker compose up                         # the server only (REST :8000, gRPC :50051)
 #   docker compose --profile loadtest up      # server + a load-test run against it
+#   docker compose --profile loadtest up --abort-on-container-exit --exit-code-from loadtest
+#                                             # the same, stopping when the load test ends
 #   docker-compose ... (v1.28+) works the same
 #
 # No top-level `version:` key: Compose v2 treats it as obsolete (and warns), and docker-compose

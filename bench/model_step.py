@@ -97,6 +97,56 @@ def fmt_g(x: float) -> str:
     return f"{x:.0f}" if x >= 100 else f"{x:.1f}" if x >= 1 else f"{x:.3f}"
 
 
+class CpuMeter:
+    """CPU time used by OTHER processes (in cores) over an interval, from /proc/stat minus this
+    process's own ticks: a contention gauge (this machine is shared with test runs)."""
+
+    def __init__(self):
+        self.hz = os.sysconf("SC_CLK_TCK") if hasattr(os, "sysconf") else 100
+        self.t0 = self.b0 = self.m0 = None
+
+    @staticmethod
+    def _busy() -> int | None:
+        try:
+            f = [int(x) for x in Path("/proc/stat").read_text().split("\n", 1)[0].split()[1:]]
+        except (OSError, ValueError):
+            return None
+        return sum(f) - f[3] - (f[4] if len(f) > 4 else 0)          # minus idle, iowait
+
+    @staticmethod
+    def _mine() -> int | None:
+        try:
+            f = Path("/proc/self/stat").read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            return None
+        return int(f[11]) + int(f[12])                                   # utime + stime
+
+    def start(self):
+        self.t0, self.b0, self.m0 = time.perf_counter(), self._busy(), self._mine()
+        return self
+
+    def others_cores(self) -> float | None:
+        b, m = self._busy(), self._mine()
+        if None in (b, m, self.b0, self.m0):
+            return None
+        wall = time.perf_counter() - self.t0
+        return max(0.0, ((b - self.b0) - (m - self.m0)) / self.hz / max(wall, 1e-9))
+
+
+def wait_quiet(max_wait: float, threshold: float = 0.3, log=None) -> float:
+    """Wait (up to max_wait s) until other processes use < threshold cores over 1 s."""
+    t0 = time.perf_counter()
+    while True:
+        m = CpuMeter().start()
+        time.sleep(1.0)
+        busy = m.others_cores()
+        if busy is None or busy < threshold or time.perf_counter() - t0 >= max_wait:
+            waited = time.perf_counter() - t0
+            if log is not None and waited > 1.5:
+                log(f"  waited {waited:.0f} s for a quiet machine (others at {busy:.2f} cores)")
+            return waited
+
+
 # ------------------------------------------------------------------------------- machine numbers
 def machine_numbers(reps: int = 7) -> dict:
     out = {}
@@ -251,6 +301,7 @@ def bench_dtype(model: VLDrive, preset: str, dname: str, repeats: int, rerun_rep
 
     # ---- encoder: latency over P distinct frames (their features are the step inputs)
     model.encode(sensors[0])                                   # warm-up
+    meter = CpuMeter().start()
     enc_t, pool = [], []
     for s in sensors:
         t0 = time.perf_counter()
@@ -258,6 +309,7 @@ def bench_dtype(model: VLDrive, preset: str, dname: str, repeats: int, rerun_rep
         enc_t.append(time.perf_counter() - t0)
         pool.append(f)
     res["encoder_s"] = enc_t
+    res["others_cores_during_encoder"] = meter.others_cores()
     enc_flops, _ = count_flops(lambda: model.encode(sensors[0]))
     res["encoder_flops"] = enc_flops
     log(f"    encoder {fmt_ms(med(enc_t))} ms  {enc_flops / 1e9:.1f} GFLOP")
@@ -288,6 +340,7 @@ def bench_dtype(model: VLDrive, preset: str, dname: str, repeats: int, rerun_rep
 
     # ---- timed steps at a full window
     probe.clear()
+    meter = CpuMeter().start()
     step_t, kept, cached = [], [], []
     for _ in range(repeats):
         t0 = time.perf_counter()
@@ -297,6 +350,7 @@ def bench_dtype(model: VLDrive, preset: str, dname: str, repeats: int, rerun_rep
         cached.append(st.vis.n_frames)
     assert all(c == WINDOW - 1 for c in cached), cached
     res["step_s"] = step_t
+    res["others_cores_during_steps"] = meter.others_cores()
     res["kept_tokens"] = kept
     res["cached_tokens_after"] = st.vis.n_tokens
     parts = {k: probe.times(k) for k in ("connector", "lm_step", "heads")}
@@ -333,12 +387,14 @@ def bench_dtype(model: VLDrive, preset: str, dname: str, repeats: int, rerun_rep
         keep = out.keep.reshape(WINDOW, -1).sum(-1)
     res["rerun_tokens"] = int(keep.sum()) + len(ids)
     probe.clear()
+    meter = CpuMeter().start()
     clip_t = []
     for _ in range(rerun_repeats):
         t0 = time.perf_counter()
         rerun()
         clip_t.append(time.perf_counter() - t0)
     res["rerun_s"] = clip_t
+    res["others_cores_during_reruns"] = meter.others_cores()
     res["rerun_parts_s"] = {k: probe.times(k) for k in ("connector", "lm_full", "heads")}
     log(f"    re-run  forward_clip {fmt_ms(med(clip_t))} ms, LM {fmt_ms(med(res['rerun_parts_s']['lm_full']))} ms "
         f"over {res['rerun_tokens']} tokens, {total / 1e9:.1f} GFLOP")
@@ -354,6 +410,11 @@ def summarize(r: dict, n_params: int, lm_step_weight_bytes: int) -> dict:
     s["enc_p90_ms"] = pct(r["encoder_s"], 0.9) * 1e3
     s["step_ms"] = med(r["step_s"]) * 1e3
     s["step_p90_ms"] = pct(r["step_s"], 0.9) * 1e3
+    s["step_min_ms"] = min(r["step_s"]) * 1e3
+    s["enc_min_ms"] = min(r["encoder_s"]) * 1e3
+    s["others_cores"] = max(x for x in (r["others_cores_during_encoder"],
+                                        r["others_cores_during_steps"],
+                                        r["others_cores_during_reruns"], 0.0) if x is not None)
     for k, v in r["step_parts_s"].items():
         s[f"{k}_ms"] = med(v) * 1e3
     s["other_ms"] = med(r["step_other_s"]) * 1e3
@@ -399,7 +460,8 @@ def markdown(meta: dict, rows: list[dict]) -> str:
     L.append(f"- date: {meta['date']}")
     L.append(f"- command: `{meta['command']}`")
     L.append(f"- machine: {meta['cpu']}, {meta['cores']} cores visible, torch {meta['torch']} "
-             f"(CPU capability {meta['cpu_capability']}), torch threads {meta['threads']}")
+             f"(CPU capability {meta['cpu_capability']}), torch threads {meta['threads']}, "
+             f"load average at start/end {meta['loadavg_start']} / {meta['loadavg_end']}")
     L.append(f"- matmul 2048³: fp32 {m['matmul_2048_fp32_gflops']:.0f} GFLOP/s, "
              f"bf16 {m['matmul_2048_bf16_gflops']:.0f} GFLOP/s "
              f"(bf16/fp32 {m['matmul_2048_bf16_gflops'] / m['matmul_2048_fp32_gflops']:.1f}×)")
@@ -419,20 +481,23 @@ def markdown(meta: dict, rows: list[dict]) -> str:
              "only).\n")
     L.append("## 1. Latency at a full 40-frame window (ms)\n")
     L.append("| preset | dtype | params | kept/frame | encoder | step (connector+LM+heads) | "
-             "connector | LM | heads | other | **total** | steps |")
-    L.append("|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
+             "connector | LM | heads | other | **total** | steps | step min | other procs |")
+    L.append("|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
     for s in rows:
         L.append(f"| {s['preset']} | {s['dtype']} | {s['params_b']:.3f} B | {s['kept_mean']:.1f} | "
                  f"{fmt_ms(s['enc_ms'] / 1e3)} ({fmt_ms(s['enc_p90_ms'] / 1e3)}) | "
                  f"{fmt_ms(s['step_ms'] / 1e3)} ({fmt_ms(s['step_p90_ms'] / 1e3)}) | "
                  f"{fmt_ms(s['connector_ms'] / 1e3)} | {fmt_ms(s['lm_step_ms'] / 1e3)} | "
                  f"{fmt_ms(s['heads_ms'] / 1e3)} | {fmt_ms(s['other_ms'] / 1e3)} | "
-                 f"**{fmt_ms(s['total_ms'] / 1e3)}** | {s['n_steps']} |")
+                 f"**{fmt_ms(s['total_ms'] / 1e3)}** | {s['n_steps']} | "
+                 f"{fmt_ms(s['step_min_ms'] / 1e3)} | {s['others_cores']:.2f} |")
     L.append("\n`step` = `model.step` on precomputed encoder features; connector = CCDP scorer "
              "+ MEFA (`model.connect`); LM = `lm.step_visual` (new frame's tokens against the "
              "text + 39-frame KV cache); other = memory-bank average, cache commit/evict, glue. "
              "Part columns are medians of each part, so they need not sum to the step median. "
-             "total = encoder median + step median.\n")
+             "total = encoder median + step median. other procs = CPU cores used by other "
+             "processes during the timed parts (max of encoder / steps / re-runs; the machine is "
+             "shared, and with 2 cores any value above ~0.2 inflates the timings).\n")
     L.append("## 2. FLOPs and achieved throughput\n")
     L.append("| preset | dtype | encoder GFLOP | step GFLOP | (connector / LM / heads) | "
              "encoder GFLOP/s | step GFLOP/s | connector GFLOP/s | LM GFLOP/s | "
@@ -443,7 +508,7 @@ def markdown(meta: dict, rows: list[dict]) -> str:
                  f"{fmt_g(s['connector_gflop'])} / {fmt_g(s['lm_step_gflop'])} / {fmt_g(s['heads_gflop'])} | "
                  f"{fmt_g(s['enc_gflops'])} | {fmt_g(s['step_gflops'])} | "
                  f"{fmt_g(s['connector_gflops'])} | {fmt_g(s['lm_step_gflops'])} | "
-                 f"{s['lm_step_weight_gb'] * 1e3:.0f} MB | {s['lm_step_weight_gbs']:.1f} |")
+                 f"{fmt_g(s['lm_step_weight_gb'] * 1e3)} MB | {s['lm_step_weight_gbs']:.1f} |")
     L.append(f"\nCompare with matmul peak above (fp32 {m['matmul_2048_fp32_gflops']:.0f}, bf16 "
              f"{m['matmul_2048_bf16_gflops']:.0f} GFLOP/s). LM weights/step = bytes of the LM "
              "layer + final-norm weights (embedding table excluded: a visual step never reads "
@@ -486,7 +551,10 @@ def main(argv=None) -> int:
                     help="timed steps for the 1.1 B presets (default: --repeats)")
     ap.add_argument("--rerun-repeats", type=int, default=3,
                     help="timed LMDrive-style re-runs, small presets")
-    ap.add_argument("--big-rerun-repeats", type=int, default=1,
+    ap.add_argument("--quiet-wait", type=float, default=30.0,
+                    help="before each preset×dtype, wait up to this many s for other processes "
+                         "to go quiet (0: never wait)")
+    ap.add_argument("--big-rerun-repeats", type=int, default=2,
                     help="timed LMDrive-style re-runs, 1.1 B presets (after one counted run)")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--out", default=str(ROOT / "bench" / "results" / "model_step.md"))
@@ -500,6 +568,7 @@ def main(argv=None) -> int:
         VLDriveConfig.from_name(p)                  # fail early on a typo
 
     t_start = time.perf_counter()
+    load0 = _loadavg()
     torch.set_num_threads(args.threads)
     log = lambda msg: print(msg, file=sys.stderr, flush=True)  # noqa: E731
     log(f"torch {torch.__version__}, threads {torch.get_num_threads()}")
@@ -522,10 +591,12 @@ def main(argv=None) -> int:
                 reps = (args.big_repeats or args.repeats) if big else args.repeats
                 rr = args.big_rerun_repeats if big else args.rerun_repeats
                 log(f"  {dname}: {reps} steps, {rr} re-runs")
+                waited = wait_quiet(args.quiet_wait, log=log) if args.quiet_wait > 0 else 0.0
                 t0 = time.perf_counter()
                 r = bench_dtype(model, preset, dname, reps, rr, log)
                 r["wall_s"] = time.perf_counter() - t0
                 r["build_s"] = t_build
+                r["waited_for_quiet_s"] = waited
                 s = summarize(r, n_params, lm_w)
                 r["summary"] = s
                 rows.append(s)
@@ -545,6 +616,8 @@ def main(argv=None) -> int:
         "threads": torch.get_num_threads(),
         "machine": machine,
         "runtime_s": runtime,
+        "loadavg_start": load0,
+        "loadavg_end": _loadavg(),
         "raw": raw,
     }
     md = markdown(meta, rows)
@@ -555,6 +628,13 @@ def main(argv=None) -> int:
     out.with_suffix(".json").write_text(json.dumps(meta, indent=1, default=str) + "\n")
     log(f"wrote {out} and {out.with_suffix('.json')} ({runtime:.0f} s)")
     return 0
+
+
+def _loadavg() -> str:
+    try:
+        return " ".join(f"{x:.2f}" for x in os.getloadavg())
+    except OSError:
+        return "n/a"
 
 
 def _cpu_name() -> str:

@@ -122,11 +122,12 @@ def lidar_bytes(points) -> bytes:
 # --- geometry (torchvision semantics) -------------------------------------------------------
 
 def resized_size(width: int, height: int, short_side: int) -> tuple[int, int]:
-    """(width, height) after torchvision's ``Resize(short_side)``: the short side becomes
-    ``short_side``, the long side ``int(short_side * long / short)``."""
+    """(width, height) after resizing the short side to ``short_side``; the long side is
+    rounded to the nearest pixel, which gives LMDrive's documented sizes (800×600 → 341×256,
+    400×300 → 195×146; truncation would give 194)."""
     if width <= height:
-        return short_side, int(short_side * height / width)
-    return int(short_side * width / height), short_side
+        return short_side, int(round(short_side * height / width))
+    return int(round(short_side * width / height)), short_side
 
 
 def center_crop_box(width: int, height: int, crop: int) -> tuple[int, int, int, int]:

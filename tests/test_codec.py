@@ -100,13 +100,14 @@ def ref_normalise(crop_u8):
 
 
 def ref_view(arr, short, crop):
-    """Independent LMDrive transform: Resize(short) (PIL bilinear) + CenterCrop + Normalize."""
+    """Independent LMDrive transform: resize the short side (PIL bilinear, long side rounded
+    to LMDrive's documented 341×256 / 195×146) + CenterCrop + Normalize."""
     h, w = arr.shape[:2]
     if short is not None:
         if w <= h:
-            nw, nh = short, int(short * h / w)
+            nw, nh = short, round(short * h / w)
         else:
-            nw, nh = int(short * w / h), short
+            nw, nh = round(short * w / h), short
         arr = np.asarray(Image.fromarray(arr).resize((nw, nh), Image.BILINEAR))
     h, w = arr.shape[:2]
     top = int(round((h - crop) / 2.0))
@@ -134,13 +135,13 @@ def raises_invalid(fn, message, field=None):
 # --- geometry -------------------------------------------------------------------------------
 
 def test_geometry_helpers():
-    # LMDrive: 800x600 front -> 341x256 -> 224 crop; 400x300 sides -> 194x146 -> 128 crop
+    # LMDrive: 800x600 front -> 341x256 -> 224 crop; 400x300 sides -> 195x146 -> 128 crop
     assert resized_size(800, 600, 256) == (341, 256)
     assert resized_size(1200, 900, 256) == (341, 256)
-    assert resized_size(400, 300, 146) == (194, 146)
-    assert resized_size(300, 400, 146) == (146, 194)       # portrait: width is the short side
+    assert resized_size(400, 300, 146) == (195, 146)
+    assert resized_size(300, 400, 146) == (146, 195)       # portrait: width is the short side
     assert center_crop_box(341, 256, 224) == (58, 16, 282, 240)   # round(58.5) == 58
-    assert center_crop_box(194, 146, 128) == (33, 9, 161, 137)
+    assert center_crop_box(195, 146, 128) == (34, 9, 162, 137)
     assert center_crop_box(800, 600, 128) == (336, 236, 464, 364)
     # tiny: 200x150 -> 97x73 -> 64; 100x75 -> 49x37 -> 32; centre 32 of 200x150
     assert resized_size(200, 150, 73) == (97, 73)
