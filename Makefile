@@ -26,6 +26,7 @@ serve: $(STAMP)
 	$(VPY) -m vldrive.cli serve --http-port $(HTTP_PORT) --grpc-port $(GRPC_PORT)
 
 test: $(STAMP)
+	@scripts/ensure-test-tools.sh
 	$(VPY) -m pytest
 
 bench: $(STAMP)
