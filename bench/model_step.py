@@ -275,17 +275,25 @@ def count_flops(fn, probe: Probe | None = None):
     return fc.get_total_flops(), out
 
 
-def profile_top(fn, steps: int, top: int = 8) -> list[dict]:
+def profile_step(fn, steps: int, top: int = 8) -> dict:
+    """Top ops by self CPU time, and which SDPA kernels ran (inclusive share of the time)."""
     from torch.profiler import ProfilerActivity, profile
     with profile(activities=[ProfilerActivity.CPU]) as prof:
         for _ in range(steps):
             fn()
-    rows = [e for e in prof.key_averages() if e.self_cpu_time_total > 0]
-    total = sum(e.self_cpu_time_total for e in rows)
+    ev = list(prof.key_averages())
+    rows = [e for e in ev if e.self_cpu_time_total > 0]
+    total = sum(e.self_cpu_time_total for e in rows) or 1
     rows.sort(key=lambda e: e.self_cpu_time_total, reverse=True)
-    return [{"op": e.key, "self_ms_per_call_of_fn": e.self_cpu_time_total / 1e3 / steps,
-             "share": e.self_cpu_time_total / total, "calls_per_fn": e.count / steps}
-            for e in rows[:top]]
+    sdpa = [{"kernel": e.key.replace("aten::_scaled_dot_product_", ""),
+             "share": e.cpu_time_total / total, "calls_per_fn": e.count / steps}
+            for e in ev if e.key.startswith("aten::_scaled_dot_product_")
+            and not e.key.endswith("_attention")]
+    sdpa.sort(key=lambda d: d["share"], reverse=True)
+    return {"top": [{"op": e.key, "self_ms_per_fn": e.self_cpu_time_total / 1e3 / steps,
+                     "share": e.self_cpu_time_total / total, "calls_per_fn": e.count / steps}
+                    for e in rows[:top]],
+            "sdpa": sdpa}
 
 
 # ------------------------------------------------------------------------------- one configuration
@@ -293,7 +301,7 @@ def bench_dtype(model: VLDrive, preset: str, dname: str, repeats: int, rerun_rep
                 log) -> dict:
     cfg = model.cfg
     dtype = DTYPES[dname]
-    res: dict = {"preset": preset, "dtype": dname}
+    res: dict = {"preset": preset, "dtype": dname, "n_tokens": cfg.encoder.n_tokens}
     gen = torch.Generator().manual_seed(1234)
     P = max(repeats, 4)
     sensors = [synthetic_sensors(cfg.encoder, 1, generator=gen, speed=4.0) for _ in range(P)]
@@ -370,7 +378,7 @@ def bench_dtype(model: VLDrive, preset: str, dname: str, repeats: int, rerun_rep
     log(f"    step    {fmt_g(total / 1e9)} GFLOP  (kept {r.kept_tokens})")
 
     # ---- where the time goes (2 profiled steps)
-    res["step_profile_top"] = profile_top(do_step, 2)
+    res["step_profile"] = profile_step(do_step, 2)
     assert st.vis.n_frames == WINDOW - 1
 
     # ---- LMDrive-style re-run over the last W frames (+ the instruction), no KV cache
@@ -406,6 +414,7 @@ def bench_dtype(model: VLDrive, preset: str, dname: str, repeats: int, rerun_rep
 def summarize(r: dict, n_params: int, lm_step_weight_bytes: int) -> dict:
     s = {"preset": r["preset"], "dtype": r["dtype"]}
     s["kept_mean"] = sum(r["kept_tokens"]) / len(r["kept_tokens"])
+    s["n_tokens"] = r["n_tokens"]
     s["enc_ms"] = med(r["encoder_s"]) * 1e3
     s["enc_p90_ms"] = pct(r["encoder_s"], 0.9) * 1e3
     s["step_ms"] = med(r["step_s"]) * 1e3
@@ -462,21 +471,28 @@ def markdown(meta: dict, rows: list[dict]) -> str:
     L.append(f"- machine: {meta['cpu']}, {meta['cores']} cores visible, torch {meta['torch']} "
              f"(CPU capability {meta['cpu_capability']}), torch threads {meta['threads']}, "
              f"load average at start/end {meta['loadavg_start']} / {meta['loadavg_end']}")
-    L.append(f"- matmul 2048³: fp32 {m['matmul_2048_fp32_gflops']:.0f} GFLOP/s, "
-             f"bf16 {m['matmul_2048_bf16_gflops']:.0f} GFLOP/s "
-             f"(bf16/fp32 {m['matmul_2048_bf16_gflops'] / m['matmul_2048_fp32_gflops']:.1f}×)")
-    L.append(f"- skinny GEMM 32×4096 @ 4096×11008 (LM-step shape): fp32 "
-             f"{m['skinny_32x4096x11008_fp32_gflops']:.0f} GFLOP/s "
-             f"({m['skinny_32x4096x11008_fp32_weight_gbs']:.1f} GB/s of weights), bf16 "
-             f"{m['skinny_32x4096x11008_bf16_gflops']:.0f} GFLOP/s "
-             f"({m['skinny_32x4096x11008_bf16_weight_gbs']:.1f} GB/s)")
-    L.append(f"- memory read bandwidth (1 GiB sum): {m['mem_read_gbs']:.1f} GB/s")
+    e = meta["machine_end"]
+
+    def both(key, f="{:.0f}"):
+        return f"{f.format(m[key])} / {f.format(e[key])}"
+
+    L.append("- machine numbers, measured at the start / at the end of the run:")
+    L.append(f"  - matmul 2048³: fp32 {both('matmul_2048_fp32_gflops')} GFLOP/s, "
+             f"bf16 {both('matmul_2048_bf16_gflops')} GFLOP/s "
+             f"(bf16/fp32 {m['matmul_2048_bf16_gflops'] / m['matmul_2048_fp32_gflops']:.1f}× / "
+             f"{e['matmul_2048_bf16_gflops'] / e['matmul_2048_fp32_gflops']:.1f}×)")
+    L.append(f"  - skinny GEMM 32×4096 @ 4096×11008 (the LM-step shape, weights streamed from "
+             f"memory): fp32 {both('skinny_32x4096x11008_fp32_gflops')} GFLOP/s "
+             f"({both('skinny_32x4096x11008_fp32_weight_gbs', '{:.1f}')} GB/s of weights), bf16 "
+             f"{both('skinny_32x4096x11008_bf16_gflops')} GFLOP/s "
+             f"({both('skinny_32x4096x11008_bf16_weight_gbs', '{:.1f}')} GB/s)")
+    L.append(f"  - memory read bandwidth (sum over 1 GiB fp32): {both('mem_read_gbs', '{:.1f}')} GB/s")
     L.append(f"- total runtime: {meta['runtime_s']:.0f} s")
     L.append("")
     L.append("Setup: batch 1, random weights (LM N(0, 0.02), rest module defaults), synthetic "
              "sensors; `frame_window=40`, `lm_frame_stride=1`, a 12-token instruction; each "
              "timed step sees 39 cached LM frames + its own (full window) and commits/evicts one "
-             "frame. CCDP keep bias calibrated to keep ≈30% of 106 tokens. Median (p90) over "
+             "frame. CCDP keep bias calibrated to keep ≈30% of the N encoder tokens. Median (p90) over "
              "the timed steps; FLOPs from `torch.utils.flop_counter` (matmul/conv/attention "
              "only).\n")
     L.append("## 1. Latency at a full 40-frame window (ms)\n")
@@ -484,7 +500,7 @@ def markdown(meta: dict, rows: list[dict]) -> str:
              "connector | LM | heads | other | **total** | steps | step min | other procs |")
     L.append("|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
     for s in rows:
-        L.append(f"| {s['preset']} | {s['dtype']} | {s['params_b']:.3f} B | {s['kept_mean']:.1f} | "
+        L.append(f"| {s['preset']} | {s['dtype']} | {s['params_b']:.3f} B | {s['kept_mean']:.1f} / {s['n_tokens']} | "
                  f"{fmt_ms(s['enc_ms'] / 1e3)} ({fmt_ms(s['enc_p90_ms'] / 1e3)}) | "
                  f"{fmt_ms(s['step_ms'] / 1e3)} ({fmt_ms(s['step_p90_ms'] / 1e3)}) | "
                  f"{fmt_ms(s['connector_ms'] / 1e3)} | {fmt_ms(s['lm_step_ms'] / 1e3)} | "
@@ -509,8 +525,9 @@ def markdown(meta: dict, rows: list[dict]) -> str:
                  f"{fmt_g(s['enc_gflops'])} | {fmt_g(s['step_gflops'])} | "
                  f"{fmt_g(s['connector_gflops'])} | {fmt_g(s['lm_step_gflops'])} | "
                  f"{fmt_g(s['lm_step_weight_gb'] * 1e3)} MB | {s['lm_step_weight_gbs']:.1f} |")
-    L.append(f"\nCompare with matmul peak above (fp32 {m['matmul_2048_fp32_gflops']:.0f}, bf16 "
-             f"{m['matmul_2048_bf16_gflops']:.0f} GFLOP/s). LM weights/step = bytes of the LM "
+    L.append(f"\nCompare with the matmul peak above (fp32 {both('matmul_2048_fp32_gflops')}, "
+             f"bf16 {both('matmul_2048_bf16_gflops')} GFLOP/s) and the skinny GEMM's weight "
+             f"GB/s. LM weights/step = bytes of the LM "
              "layer + final-norm weights (embedding table excluded: a visual step never reads "
              "it); LM weight GB/s = that / LM step time.\n")
     L.append("## 3. LMDrive-style re-run (no KV cache) vs the incremental step\n")
@@ -535,9 +552,16 @@ def markdown(meta: dict, rows: list[dict]) -> str:
              "new frame (from the step) + LM re-run + heads. forward_clip = connector over all 40 "
              "frames + LM re-run + heads at 40 frames, vs `model.step`.\n")
     L.append("## 4. Where a step's time goes (profiler, self CPU time, top ops)\n")
+    L.append("Share of the profiled step's CPU time; SDPA = which attention kernel ran "
+             "(inclusive share, calls per step: `attention_math` is the unfused fallback, "
+             "`flash_attention_for_cpu` the fused kernel).\n")
     for s, r in zip(rows, meta["raw"]):
-        top = ", ".join(f"{e['op']} {e['share'] * 100:.0f}%" for e in r["step_profile_top"][:6])
-        L.append(f"- {s['preset']} {s['dtype']}: {top}")
+        pr = r["step_profile"]
+        top = ", ".join(f"{e['op'].replace('aten::', '')} {e['share'] * 100:.0f}%"
+                        for e in pr["top"][:6])
+        sd = ", ".join(f"{d['kernel']} {d['share'] * 100:.0f}% ({d['calls_per_fn']:.0f})"
+                       for d in pr["sdpa"])
+        L.append(f"- {s['preset']} {s['dtype']}: {top}; SDPA: {sd or 'none'}")
     L.append("")
     return "\n".join(L)
 
@@ -565,13 +589,18 @@ def main(argv=None) -> int:
         if d not in DTYPES:
             ap.error(f"--dtypes: unknown dtype {d!r}; choose from {sorted(DTYPES)}")
     for p in presets:
-        VLDriveConfig.from_name(p)                  # fail early on a typo
+        try:
+            VLDriveConfig.from_name(p)              # fail early on a typo
+        except ValueError as e:
+            ap.error(f"--presets: {e}")
 
     t_start = time.perf_counter()
     load0 = _loadavg()
     torch.set_num_threads(args.threads)
     log = lambda msg: print(msg, file=sys.stderr, flush=True)  # noqa: E731
     log(f"torch {torch.__version__}, threads {torch.get_num_threads()}")
+    if args.quiet_wait > 0:
+        wait_quiet(args.quiet_wait, log=log)
     machine = machine_numbers()
     log("machine: " + ", ".join(f"{k} {v:.1f}" for k, v in machine.items()))
 
@@ -605,6 +634,10 @@ def main(argv=None) -> int:
             del model
             free()
 
+    if args.quiet_wait > 0:
+        wait_quiet(args.quiet_wait, log=log)
+    machine_end = machine_numbers()
+    log("machine (end): " + ", ".join(f"{k} {v:.1f}" for k, v in machine_end.items()))
     runtime = time.perf_counter() - t_start
     meta = {
         "date": datetime.datetime.now().astimezone().isoformat(timespec="seconds"),
@@ -615,6 +648,7 @@ def main(argv=None) -> int:
         "cpu_capability": torch.backends.cpu.get_cpu_capability(),
         "threads": torch.get_num_threads(),
         "machine": machine,
+        "machine_end": machine_end,
         "runtime_s": runtime,
         "loadavg_start": load0,
         "loadavg_end": _loadavg(),

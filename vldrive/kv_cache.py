@@ -18,8 +18,8 @@ import torch
 
 @dataclass
 class TextKV:
-    k2: list[torch.Tensor] = field(default_factory=list)   # per layer (nkv, Lt, 2d)
-    v: list[torch.Tensor] = field(default_factory=list)    # per layer (nkv, Lt, d)
+    k2: list[torch.Tensor] = field(default_factory=list)   # per layer (nkv, Lt, 2d) [k | 0]
+    v: list[torch.Tensor] = field(default_factory=list)    # per layer (nkv, Lt, 2d) [v | 0]
     segment_lengths: list[int] = field(default_factory=list)
     segment_arrivals: list[int] = field(default_factory=list)
 
@@ -31,16 +31,20 @@ class TextKV:
         d = self.k2[0].shape[-1] // 2 if self.k2 else 0
         return [k[..., :d] for k in self.k2]
 
+    def raw_v(self) -> list[torch.Tensor]:
+        d = self.v[0].shape[-1] // 2 if self.v else 0
+        return [v[..., :d] for v in self.v]
+
     def appended(self, new_k: list[torch.Tensor], new_v: list[torch.Tensor],
                  arrival: int) -> "TextKV":
-        """A new TextKV with one more segment (new_k unrotated (nkv, n, d)); self unchanged."""
+        """A new TextKV with one more segment (new_k unrotated, new_v, each (nkv, n, d));
+        self unchanged."""
         n = new_k[0].shape[1] if new_k else 0
         k2 = [torch.cat([k, torch.zeros_like(k)], dim=-1) for k in new_k]
+        v = [torch.cat([t, torch.zeros_like(t)], dim=-1) for t in new_v]
         if self.k2:
             k2 = [torch.cat([a, b], dim=1) for a, b in zip(self.k2, k2)]
-            v = [torch.cat([a, b], dim=1) for a, b in zip(self.v, new_v)]
-        else:
-            v = list(new_v)
+            v = [torch.cat([a, b], dim=1) for a, b in zip(self.v, v)]
         return TextKV(k2, v, self.segment_lengths + [n], self.segment_arrivals + [arrival])
 
     def truncated(self, n_segments: int) -> "TextKV":
@@ -57,7 +61,7 @@ class VisualKV:
     def __init__(self, n_layers: int):
         self.n_layers = n_layers
         self.k2: list[torch.Tensor] | None = None   # per layer (nkv, cap, 2d)
-        self.v: list[torch.Tensor] | None = None    # per layer (nkv, cap, d)
+        self.v: list[torch.Tensor] | None = None    # per layer (nkv, cap, 2d) = [v | 0]
         self.start = 0
         self.end = 0
         self.frame_lengths: deque[int] = deque()

@@ -224,8 +224,8 @@ class LiteLM(nn.Module):
 
         x (sum n_b, H): the sessions' new visual tokens, concatenated.
         lengths: n_b per session; start_pos: visual RoPE position of each session's first token.
-        text_kv[b]: (list of per-layer K2 (nkv, Lt, 2d) = [k | 0], list of V (nkv, Lt, d))
-        vis_kv[b]:  (list of per-layer K2 (nkv, Lv, 2d) = [0 | R(k)], list of V)
+        text_kv[b]: (list of per-layer K2 (nkv, Lt, 2d) = [k | 0], list of V2 = [v | 0])
+        vis_kv[b]:  (list of per-layer K2 (nkv, Lv, 2d) = [0 | R(k)], list of V2 = [v | 0])
         → final-normed hidden (sum n_b, H), new K2 rows per session per layer, new V rows.
         Dense layers run on all sessions' tokens at once; attention runs per session (its keys
         are that session's cache), one SDPA call each.
@@ -248,20 +248,23 @@ class LiteLM(nn.Module):
                 cos, sin = rope[b]
                 rq, rk = apply_rope(qb, cos, sin), apply_rope(kb, cos, sin)
                 k2_new = torch.cat([torch.zeros_like(rk), rk], dim=-1)        # (nkv, n, 2d)
+                # V is stored zero-padded to 2d as well: equal q/k/v widths let SDPA use its
+                # fused CPU kernel (unequal widths fall back to the slow unfused path)
+                v2_new = torch.cat([vb, torch.zeros_like(vb)], dim=-1)        # (nkv, n, 2d)
                 tk, tv = text_kv[b][0][li], text_kv[b][1][li]
                 ck, cv = vis_kv[b][0][li], vis_kv[b][1][li]
                 keys = torch.cat([tk, ck, k2_new], dim=1)                     # (nkv, S_b, 2d)
-                vals = torch.cat([tv, cv, vb], dim=1)                         # (nkv, S_b, d)
+                vals = torch.cat([tv, cv, v2_new], dim=1)                     # (nkv, S_b, 2d)
                 q2 = torch.cat([qb, rq], dim=-1)                              # (nh, n, 2d)
                 prefix = tk.shape[1] + ck.shape[1]
                 mask = torch.cat([torch.ones(n, prefix, dtype=torch.bool, device=x.device),
                                   causal[b]], dim=1)                          # (n, S_b)
                 o = F.scaled_dot_product_attention(q2[None], keys[None], vals[None],
                                                    attn_mask=mask, scale=scale,
-                                                   enable_gqa=True)[0]       # (nh, n, d)
-                outs.append(o.transpose(0, 1).reshape(n, -1))
+                                                   enable_gqa=True)[0]       # (nh, n, 2d)
+                outs.append(o[..., :d].transpose(0, 1).reshape(n, -1))
                 new_k[b].append(k2_new)
-                new_v[b].append(vb)
+                new_v[b].append(v2_new)
                 off += n
             x = x + blk.self_attn.o_proj(torch.cat(outs, dim=0))
             x = x + blk.mlp(blk.post_attention_layernorm(x))

@@ -119,7 +119,7 @@ class VLDrive(nn.Module):
     def add_notice(self, state: SessionState, ids: list[int]) -> None:
         """A notice is a later text segment; frames from the next one on attend to it."""
         self._check_text(state, ids, "notice", state.text.length)
-        k, v = self._prefill(ids, state.text.raw_k(), state.text.v)
+        k, v = self._prefill(ids, state.text.raw_k(), state.text.raw_v())
         state.text = state.text.appended(k, v, arrival=state.frames_seen)
         state.text_ids = state.text_ids + [list(ids)]
 
@@ -153,13 +153,12 @@ class VLDrive(nn.Module):
         fv, _, _, counts, _, _ = self.connect(feats, mem_avg, sample=False)
         x = torch.cat([fv[b, :n] for b, n in enumerate(counts)], dim=0)  # (Σn, H)
         empty2 = fv.new_zeros(lm.n_kv_heads, 0, 2 * lm.head_dim)
-        empty1 = fv.new_zeros(lm.n_kv_heads, 0, lm.head_dim)
         text_kv, vis_kv = [], []
         for s in states:
             text_kv.append((s.text.k2, s.text.v) if s.text.k2 else
-                           ([empty2] * lm.n_layers, [empty1] * lm.n_layers))
+                           ([empty2] * lm.n_layers, [empty2] * lm.n_layers))
             ck, cv = s.vis.live()
-            vis_kv.append((ck, cv) if ck else ([empty2] * lm.n_layers, [empty1] * lm.n_layers))
+            vis_kv.append((ck, cv) if ck else ([empty2] * lm.n_layers, [empty2] * lm.n_layers))
         h, new_k, new_v = self.lm.step_visual(x, counts, [s.vis.next_pos for s in states],
                                               text_kv, vis_kv)
         last = torch.tensor(counts).cumsum(0) - 1
