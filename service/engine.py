@@ -300,8 +300,11 @@ class Engine:
                     continue
                 batch = [first]
                 end = time.monotonic() + self.settings.max_wait_ms / 1000.0
+                # waiting for more work only pays if another live session could still send
+                # a frame; a lone vehicle never waits for a batch to fill
+                limit = min(self.settings.max_batch, max(1, len(self.store)))
                 with self._cond:
-                    while len(batch) < self.settings.max_batch:
+                    while len(batch) < limit:
                         if self._queue:
                             if isinstance(self._queue[0], _TextJob):
                                 break             # keep queue order: text ops run next

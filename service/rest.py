@@ -92,12 +92,17 @@ def create_app(engine: Engine) -> FastAPI:
         return _error_response(invalid(loc, err["msg"]))
 
     async def body(request: Request, model, message):
-        """→ (pydantic model or None, protobuf message or None) from either body format."""
+        """→ (pydantic model or None, protobuf message or None) from either body format.
+        Parsing (JSON, base64, validation: ~2 ms for a frame) runs off the event loop."""
         raw = await request.body()
         if len(raw) > settings.max_body_bytes:
             raise ServiceError(Code.PAYLOAD_TOO_LARGE, f"body: {len(raw)} bytes exceed the "
                                                        f"limit of {settings.max_body_bytes}")
-        if request.headers.get("content-type", "").startswith(PROTO):
+        proto = request.headers.get("content-type", "").startswith(PROTO)
+        return await run_in_threadpool(parse_body, raw, proto, model, message)
+
+    def parse_body(raw: bytes, proto: bool, model, message):
+        if proto:
             msg = message()
             try:
                 msg.ParseFromString(raw)
@@ -196,8 +201,10 @@ def create_app(engine: Engine) -> FastAPI:
                   "required": True}})
     async def step(session_id: str, request: Request):
         j, m = await body(request, StepJSON, pb.StepRequest)
-        inp = wire.step_input(m) if m is not None else j.to_input()
-        fut = await run_in_threadpool(engine.step, session_id, request.state.owner, inp)
+        def submit():
+            inp = wire.step_input(m) if m is not None else j.to_input()
+            return engine.step(session_id, request.state.owner, inp)
+        fut = await run_in_threadpool(submit)
         # the step completes (or is dropped) as a whole even if this client goes away
         outcome = await asyncio.wrap_future(fut)
         if _wants_proto(request):

@@ -61,6 +61,11 @@ class _DrainingServer(uvicorn.Server):
 def serve(s: ServerSettings) -> int:
     logging.basicConfig(level=getattr(logging, s.log_level.upper(), logging.INFO),
                         format="%(asctime)s %(levelname)s %(name)s %(message)s")
+    # Only the engine worker runs torch in parallel. Each thread that runs a parallel torch op
+    # gets an OpenMP team of its own; a team left behind by the main thread (model loading,
+    # dtype conversion) measurably halved the worker's throughput (bf16: 102 vs 50 ms/step).
+    # So the main thread stays single-threaded and the worker sets --threads for itself.
+    torch.set_num_threads(1)
     engine = build_engine(s).start()
     grpc_server = hs = None
     if s.grpc_port:

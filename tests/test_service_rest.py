@@ -259,6 +259,7 @@ def test_concurrent_step_on_one_session_409_aborted():
     try:
         c = TestClient(create_app(eng))
         sid = open_session(c)
+        open_session(c)                 # an idle second vehicle: the worker waits to batch
         first = {}
         th = threading.Thread(target=lambda: first.setdefault(
             "r", c.post(f"/v1/sessions/{sid}/steps", json=json_step(0))))
@@ -382,11 +383,23 @@ def test_full_queue_429():
         eng.stop()
 
 
+def test_lone_session_does_not_wait_for_a_batch():
+    eng = make_engine(max_wait_ms=2000.0, max_batch=8)
+    try:
+        c = TestClient(create_app(eng))
+        sid = open_session(c)
+        r = c.post(f"/v1/sessions/{sid}/steps", json=json_step(0)).json()
+        assert r["timings"]["queue_ms"] < 1000          # not the 2 s batch-fill wait
+    finally:
+        eng.stop()
+
+
 def test_deadline_exceeded_drops_step():
     eng = make_engine(max_wait_ms=300.0, max_batch=8)
     try:
         c = TestClient(create_app(eng))
         sid = open_session(c)
+        open_session(c)                 # an idle second vehicle: the worker waits 300 ms
         r = c.post(f"/v1/sessions/{sid}/steps", json=json_step(0, deadline_ms=50))
         _err(r, 504, "DEADLINE_EXCEEDED",
              lambda m: m.startswith("deadline_ms: step could not start before its deadline"))
@@ -403,6 +416,7 @@ def test_drain_refuses_new_sessions_and_finishes_inflight():
     try:
         c = TestClient(create_app(eng))
         sid = open_session(c)
+        open_session(c)                 # an idle second vehicle: the worker waits to batch
         res = {}
         th = threading.Thread(target=lambda: res.setdefault(
             "r", c.post(f"/v1/sessions/{sid}/steps", json=json_step(0))))
