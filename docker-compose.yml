@@ -61,8 +61,9 @@ services:
     entrypoint: ["vldrive-sim"]
     command:
       - load
+      # REST: http://server:8000; gRPC: VLDRIVE_SIM_URL=server:50051 VLDRIVE_SIM_TRANSPORT=grpc
       - --url
-      - http://server:8000
+      - ${VLDRIVE_SIM_URL:-http://server:8000}
       - --transport
       - ${VLDRIVE_SIM_TRANSPORT:-rest}
       - --vehicles
@@ -76,6 +77,7 @@ services:
     environment:
       VLDRIVE_API_KEY:
       VLDRIVE_THREADS: 1            # shares the cores with the server: one thread
+      MPLCONFIGDIR: /tmp            # matplotlib's cache dir, writable by the non-root user
       OMP_NUM_THREADS: 1
       MKL_NUM_THREADS: 1
     depends_on:

@@ -36,6 +36,7 @@ SERVE_CMD = ["vldrive", "serve", "--host", "0.0.0.0", "--http-port", "8000", "--
 CPU_INDEX = "https://download.pytorch.org/whl/cpu"
 # environment variables a container may set that are not the server's own settings
 THREAD_VARS = {"OMP_NUM_THREADS", "MKL_NUM_THREADS"}
+OTHER_ALLOWED_ENV = {"MPLCONFIGDIR"}   # matplotlib cache dir for the non-root user
 
 
 # --- Dockerfile parsing ---------------------------------------------------------------------
@@ -309,7 +310,7 @@ def test_compose_env_uses_vldrive_prefix_with_defaults(compose):
         env = _env(svc)
         assert env, name
         for key in env:
-            assert key.startswith("VLDRIVE_") or key in THREAD_VARS, f"{name}: {key}"
+            assert key.startswith("VLDRIVE_") or key in THREAD_VARS | OTHER_ALLOWED_ENV, f"{name}: {key}"
     server_env = _env(compose["services"]["server"])
     for key in ("VLDRIVE_PRESET", "VLDRIVE_DTYPE", "VLDRIVE_THREADS"):
         assert re.fullmatch(r"\$\{" + key + r":-[^}]+\}", str(server_env[key])), \
@@ -326,7 +327,7 @@ def test_compose_loadtest(compose):
     cmd = svc["command"]
     cmd = shlex.split(cmd) if isinstance(cmd, str) else [str(c) for c in cmd]
     assert cmd[0] == "load"
-    assert cmd[cmd.index("--url") + 1] == "http://server:8000"
+    assert cmd[cmd.index("--url") + 1] == "${VLDRIVE_SIM_URL:-http://server:8000}"
     assert cmd[cmd.index("--report") + 1] == "/reports"
     assert svc["depends_on"] == {"server": {"condition": "service_healthy"}}
     assert any(str(v).split(":")[1] == "/reports" for v in svc["volumes"])
