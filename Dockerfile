@@ -69,9 +69,12 @@ LABEL org.opencontainers.image.title="vldrive" \
 # collapses on the model's small ops as soon as another busy process (a simulator, the load
 # tester) shares the cores. Set these to the CPUs the container really gets, and give
 # co-located processes 1 thread each (docker-compose.yml does this for `loadtest`).
+# OMP_WAIT_POLICY=PASSIVE: idle OpenMP workers sleep instead of spinning; measured here, a
+# spinning 2-thread server next to one busy process went from ~50 ms to ~2.5 s per step.
 ENV PATH=/opt/venv/bin:$PATH \
     PYTHONUNBUFFERED=1 \
     PYTHONDONTWRITEBYTECODE=1 \
+    OMP_WAIT_POLICY=PASSIVE \
     OMP_NUM_THREADS=2 \
     MKL_NUM_THREADS=2 \
     VLDRIVE_THREADS=2

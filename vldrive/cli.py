@@ -112,6 +112,11 @@ def cmd_smoke(args) -> int:
 
 
 def cmd_serve(args) -> int:
+    # Must happen before torch (and its OpenMP runtime) is imported: idle OpenMP workers
+    # sleep instead of spinning. With spinning workers, a 2-thread server on a 2-core machine
+    # shared with one busy process (a simulator, a load generator) went from ~50 ms to ~2.5 s
+    # per step; with PASSIVE it stays at ~57 ms. Set OMP_WAIT_POLICY yourself to override.
+    os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
     from service.server import serve
     from service.settings import ServerSettings
 
