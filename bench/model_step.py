@@ -41,6 +41,7 @@ ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
+import numpy as np  # noqa: E402
 import torch  # noqa: E402
 import torch.nn as nn  # noqa: E402
 from torch.utils.flop_counter import FlopCounterMode  # noqa: E402
@@ -58,15 +59,9 @@ TEXT_TOKENS = 12
 
 
 # ------------------------------------------------------------------------------- small helpers
-def pct(xs: list[float], p: float) -> float:
-    """Linear-interpolated percentile, p in [0, 1]."""
-    s = sorted(xs)
-    if not s:
-        return float("nan")
-    i = (len(s) - 1) * p
-    lo = int(i)
-    hi = min(lo + 1, len(s) - 1)
-    return s[lo] + (s[hi] - s[lo]) * (i - lo)
+def pct(xs, p: float) -> float:
+    """Linear-interpolated percentile, p in [0, 1] (nan for no samples)."""
+    return float(np.percentile(list(xs), 100 * p)) if len(xs) else float("nan")
 
 
 def med(xs):

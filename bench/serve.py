@@ -58,13 +58,8 @@ PROTO = "application/x-protobuf"
 
 # ------------------------------------------------------------------------------ small helpers
 def pct(xs, p: float) -> float:
-    s = sorted(xs)
-    if not s:
-        return float("nan")
-    i = (len(s) - 1) * p
-    lo = int(i)
-    hi = min(lo + 1, len(s) - 1)
-    return s[lo] + (s[hi] - s[lo]) * (i - lo)
+    """Linear-interpolated percentile, p in [0, 1] (nan for no samples)."""
+    return float(np.percentile(list(xs), 100 * p)) if len(xs) else float("nan")
 
 
 def med(xs) -> float:
