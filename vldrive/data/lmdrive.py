@@ -89,6 +89,16 @@ def read_index(path: str) -> dict[str, int]:
     return out
 
 
+def _parse_json(text: str, path: str, line: int | None = None):
+    """json.loads with errors naming the file and line (`line`: the text's own line number
+    in the file, for one-object-per-line files)."""
+    try:
+        return json.loads(text)
+    except json.JSONDecodeError as e:
+        raise ValueError(f"{path}:{line if line is not None else e.lineno}: "
+                         f"invalid JSON: {e.msg}") from None
+
+
 def read_navigation(path: str) -> list[dict[str, Any]]:
     """``navigation_instruction_list.txt`` → list of entry dicts (checked keys and types)."""
     out = []
@@ -96,10 +106,7 @@ def read_navigation(path: str) -> list[dict[str, Any]]:
         for no, line in enumerate(f, 1):
             if not line.strip():
                 continue
-            try:
-                d = json.loads(line)
-            except json.JSONDecodeError as e:
-                raise ValueError(f"{path}:{no}: invalid JSON: {e.msg}") from None
+            d = _parse_json(line, path, no)
             if not isinstance(d, dict):
                 raise ValueError(f"{path}:{no}: expected a JSON object")
             missing = [k for k in _NAV_KEYS if k not in d]
@@ -121,11 +128,7 @@ def read_notices(path: str) -> dict[str, list[tuple[int, str]]]:
     if not os.path.exists(path):
         return {}
     with open(path, encoding="utf-8") as f:
-        text = f.read()
-    try:
-        data = json.loads(text)
-    except json.JSONDecodeError as e:
-        raise ValueError(f"{path}:{e.lineno}: invalid JSON: {e.msg}") from None
+        data = _parse_json(f.read(), path)
     if not isinstance(data, dict):
         raise ValueError(f"{path}:1: expected an object mapping route_path to a list")
     out: dict[str, list[tuple[int, str]]] = {}
@@ -162,11 +165,7 @@ def read_measurements(path: str) -> dict[str, np.ndarray]:
     """``measurements_all.json`` (list of per-frame dicts, or dict of lists) →
     {gps_x, gps_y, theta, speed: float64 arrays (n_frames,)}."""
     with open(path, encoding="utf-8") as f:
-        text = f.read()
-    try:
-        data = json.loads(text)
-    except json.JSONDecodeError as e:
-        raise ValueError(f"{path}:{e.lineno}: invalid JSON: {e.msg}") from None
+        data = _parse_json(f.read(), path)
     out = {}
     if isinstance(data, list):
         for i, d in enumerate(data):
