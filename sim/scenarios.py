@@ -355,6 +355,18 @@ def _lane_ids(left_free: bool, right_free: bool) -> tuple[int, ...]:
     return (() if left_free else _LANE_LEFT) + (() if right_free else _LANE_RIGHT)
 
 
+def _after_exit(rng, route, s_exit: float, approach_end: float):
+    """The navigator's "follow the road" once past a junction's exit, and the misleading
+    windows of a junction route: on the approach (impossible lane changes) and after the exit
+    (lane changes and turns). → (event, [MisleadWindow, MisleadWindow])."""
+    follow = _ev(rng, s_exit + 3.0, _pick_kind(rng, "follow_road", "keep_straight"),
+                 route.length)
+    mislead = [MisleadWindow(0.0, max(approach_end, 1.0), _lane_ids(False, False)),
+               MisleadWindow(s_exit + 3.0, route.length,
+                             _lane_ids(False, False) + _TURNS + _JUNCTION_TURNS)]
+    return follow, mislead
+
+
 def _pick_kind(rng, *kinds: str) -> str:
     return kinds[int(rng.integers(len(kinds)))]
 
@@ -400,11 +412,8 @@ def _build_intersection(direction: str, seed: int, rng) -> Scenario:
         kind = _pick_kind(rng, f"intersection_{direction}", f"turn_{direction}")
         target = s_junction
     events.append(_ev(rng, 0.0, kind, target))
-    events.append(_ev(rng, s_exit + 3.0, _pick_kind(rng, "follow_road", "keep_straight"),
-                      route.length))
-    mislead = [MisleadWindow(0.0, max(s_junction - 8.0, 1.0), _lane_ids(False, False)),
-               MisleadWindow(s_exit + 3.0, route.length,
-                             _lane_ids(False, False) + _TURNS + _JUNCTION_TURNS)]
+    follow, mislead = _after_exit(rng, route, s_exit, approach_end=s_junction - 8.0)
+    events.append(follow)
     notices = [(float(rng.uniform(0.2, 0.5) * route.length), int(rng.choice([53, 52])))]
     return Scenario(name=f"intersection-{direction}", group="intersection", seed=seed, env=env,
                     route=route, events=events, notices=notices, misleading=mislead,
@@ -549,12 +558,9 @@ def _build_roundabout(exit_no: int, seed: int, rng) -> Scenario:
     scale = route.length / (s_acc + 40.0)
     s_exit *= scale
     ring_start = (ring_start or 0.0) * scale
-    events = [_ev(rng, 0.0, f"roundabout_exit_{exit_no}"),
-              _ev(rng, s_exit + 3.0, _pick_kind(rng, "follow_road", "keep_straight"),
-                  route.length)]
-    mislead = [MisleadWindow(0.0, max(ring_start - 10.0, 1.0), _lane_ids(False, False)),
-               MisleadWindow(s_exit + 3.0, route.length,
-                             _lane_ids(False, False) + _TURNS + _JUNCTION_TURNS)]
+    events = [_ev(rng, 0.0, f"roundabout_exit_{exit_no}")]
+    follow, mislead = _after_exit(rng, route, s_exit, approach_end=ring_start - 10.0)
+    events.append(follow)
     notices = [(float(rng.uniform(0.2, 0.5) * route.length), int(rng.choice([52, 54])))]
     return Scenario(name=f"roundabout-exit-{exit_no}", group="roundabout", seed=seed, env=env,
                     route=route, events=events, notices=notices, misleading=mislead,
