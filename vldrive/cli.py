@@ -141,9 +141,22 @@ def main(argv: list[str] | None = None) -> int:
     # one process owns the machine here: use every core (2 on the dev machines)
     ps.add_argument("--threads", type=int, default=os.cpu_count() or 1)
     ps.add_argument("--instruction", default="Turn left at the next intersection.")
+    # collect / train / eval live in their own modules: each has add_arguments(p) and run(args)
+    commands = {"info": cmd_info, "smoke": cmd_smoke, "serve": cmd_serve}
+    for name, module, help_ in (
+            ("collect", "vldrive.data.collect",
+             "the simulator's expert drives the scenarios; writes an LMDrive-layout dataset"),
+            ("train", "vldrive.train", "train VLDrive (joint loss) on LMDrive-layout data"),
+            ("eval", "vldrive.evaluate",
+             "closed-loop DS / RC / IS per route-length split vs the expert and a floor")):
+        import importlib
+        mod = importlib.import_module(module)
+        mod.add_arguments(sub.add_parser(name, help=help_, description=mod.__doc__,
+                                         formatter_class=argparse.RawDescriptionHelpFormatter))
+        commands[name] = mod.run
     args = p.parse_args(argv)
     try:
-        return {"info": cmd_info, "smoke": cmd_smoke, "serve": cmd_serve}[args.cmd](args)
+        return commands[args.cmd](args)
     except (ValueError, FileNotFoundError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import os
 from dataclasses import dataclass, field, fields
 from typing import Any
 
@@ -337,6 +338,28 @@ def _small() -> VLDriveConfig:
     )
 
 
+def _mini() -> VLDriveConfig:
+    # The shipped default (trained by `make model`): vldrive-small's sensors and encoder layout
+    # with a 5×5 pooled BEV (31 tokens per frame, ~10 kept) and a 256-wide LM, so that a
+    # 40-frame training clip is ~450 LM tokens and the whole model is < 25 MB in fp32.
+    return VLDriveConfig(
+        name="vldrive-mini",
+        encoder=EncoderConfig(front_size=128, side_size=64, stem_width=16, layers=(1, 1, 1, 1),
+                              base_width=16, d_model=128, n_heads=4, ffn_dim=256, enc_layers=1,
+                              dec_layers=2, pixels_per_meter=2.0, pillar_channels=16,
+                              lidar_channels=(16, 32, 32), bev_crop=5, bev_pool=5),
+        pruning=PruningConfig(keep_ratio=0.3, min_keep=6, rec_layers=2, rec_heads=4,
+                              rec_ffn_dim=256),
+        mefa=MEFAConfig(memory_frames=10, te_hidden=128, qformer_hidden=192, qformer_layers=2,
+                        qformer_heads=4, qformer_ffn_dim=384),
+        lm=LMConfig(vocab_size=512, hidden=256, n_layers=4, n_heads=8, n_kv_heads=2,
+                    ffn_dim=688, max_text_tokens=256),
+        sensors=SensorConfig(front_width=400, front_height=300, front_resize=146, side_width=200,
+                             side_height=150, side_resize=73),
+        frame_window=40, lm_frame_stride=2,
+    )
+
+
 def _paper_connector() -> tuple[PruningConfig, MEFAConfig]:
     # R = 0.3, Z = 10, LMDrive-size Q-Former (BERT-base: 768 hidden, 12 layers, xattn every 2nd)
     return (PruningConfig(keep_ratio=0.3, min_keep=8, rec_layers=4, rec_heads=8, rec_ffn_dim=1024),
@@ -365,6 +388,7 @@ def _tinyllama() -> VLDriveConfig:
 PRESETS = {
     "vldrive-tiny": _tiny,
     "vldrive-small": _small,
+    "vldrive-mini": _mini,
     "vldrive-llama-star": _llama_star,
     "vldrive-tinyllama": _tinyllama,
 }
@@ -401,3 +425,16 @@ def sensor_spec(cfg: VLDriveConfig) -> dict:
 # Presets are validated at import so a bad edit fails loudly and early.
 for _fn in PRESETS.values():
     _fn().validate()
+
+
+# --- the shipped default model ---------------------------------------------------------------
+# `make model` (vldrive collect + vldrive train) writes it here; `vldrive serve` and
+# `vldrive eval` load it when no checkpoint is named. VLDRIVE_DEFAULT_CHECKPOINT overrides.
+DEFAULT_CHECKPOINT_DIR = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))),
+                                      "checkpoints", "vldrive-mini")
+
+
+def default_checkpoint() -> str | None:
+    """The default checkpoint directory if it exists (it holds config.json), else None."""
+    d = os.environ.get("VLDRIVE_DEFAULT_CHECKPOINT") or DEFAULT_CHECKPOINT_DIR
+    return d if os.path.isfile(os.path.join(d, "config.json")) else None
