@@ -1,0 +1,328 @@
+"""`vldrive collect` (vldrive/data/collect.py): the expert's routes in LMDrive's layout, read
+back by vldrive.data.lmdrive. Short routes (route_m 20–45 m) and vldrive-tiny's camera sizes
+keep this file at a few seconds per collected route."""
+from __future__ import annotations
+
+import filecmp
+import inspect
+import json
+import os
+import subprocess
+import sys
+import types
+
+import numpy as np
+import pytest
+from PIL import Image
+
+from sim.drive import TickRecord, future_waypoints
+from vldrive.config import VLDriveConfig
+from vldrive.data import collect as C
+from vldrive.data.lmdrive import (LMDriveClipDataset, ego_targets, read_index, read_measurements,
+                                  read_navigation, read_notices)
+
+PRESET = "vldrive-tiny"
+# highway-lane-left seed 3: the lane-change instruction comes at 29.7 m (two segments in 45 m);
+# intersection-left seed 1: a notice at ~24 m of a 30 m route
+HIGHWAY = ("highway-lane-left", 3, 45.0)
+JUNCTION = ("intersection-left", 1, 30.0)
+NOISE = 2.0
+
+
+@pytest.fixture(scope="module")
+def cfg():
+    return VLDriveConfig.from_name(PRESET)
+
+
+@pytest.fixture(scope="module")
+def spec():
+    return C.resolve_sensor_spec(PRESET)
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory, spec):
+    root = tmp_path_factory.mktemp("collect")
+    sums = [C.collect(root, name, routes=1, seed=seed, sensor_spec=spec, noise=NOISE,
+                      route_m=m, progress=False) for name, seed, m in (HIGHWAY, JUNCTION)]
+    return root, sums
+
+
+def _route(name, seed):
+    return C.route_path(name, seed)
+
+
+def _meas(root, route):
+    with open(os.path.join(root, route, "measurements_all.json")) as f:
+        return json.load(f)
+
+
+def _tree(root):
+    out = {}
+    for dp, _, fns in os.walk(root):
+        for fn in fns:
+            p = os.path.join(dp, fn)
+            out[os.path.relpath(p, root)] = p
+    return out
+
+
+def test_layout_and_reader(dataset, cfg):
+    root, sums = dataset
+    assert all(s["routes"] == 1 and s["frames"] > 25 for s in sums)
+    index = read_index(os.path.join(root, "dataset_index.txt"))
+    hw, jn = _route(*HIGHWAY[:2]), _route(*JUNCTION[:2])
+    assert list(index) == sorted([hw, jn])
+    assert hw == "highway-lane-left/seed00003"
+    sn = cfg.sensors
+    for route, n in index.items():
+        rdir = os.path.join(root, route)
+        assert sorted(os.listdir(os.path.join(rdir, "rgb_full"))) == [f"{i:04d}.jpg"
+                                                                       for i in range(n)]
+        assert len(os.listdir(os.path.join(rdir, "lidar"))) == n
+        with Image.open(os.path.join(rdir, "rgb_full", "0000.jpg")) as im:
+            assert im.size == (sn.front_width, 4 * sn.front_height) and im.format == "JPEG"
+        pts = np.load(os.path.join(rdir, "lidar", "0000.npy"))
+        assert pts.dtype == np.float16 and pts.ndim == 2 and pts.shape[1] == 4 and len(pts) > 100
+        m = _meas(root, route)
+        assert len(m) == n
+        for d in m:
+            for k in ("gps_x", "gps_y", "theta", "speed", "x_command", "y_command", "throttle",
+                      "steer", "brake", "expert_steer", "expert_throttle", "expert_brake",
+                      "perturbed", "s", "instruction_id"):
+                assert k in d, k
+            assert np.asarray(d["waypoints"]).shape == (5, 2)
+            assert d["brake"] == d["expert_brake"]          # never a brake override
+        # x_command is a route point ~20 m ahead (less near the end of the route)
+        d0 = m[0]
+        ahead = np.hypot(d0["x_command"] - d0["gps_x"], d0["y_command"] - d0["gps_y"])
+        assert 15.0 < ahead < 25.0
+
+    ds = LMDriveClipDataset(str(root), cfg)
+    assert len(ds) == 3                                  # 2 highway segments + 1 junction
+    items = [ds[i] for i in range(len(ds))]
+    for it in items:
+        T = len(it["frame_ids"])
+        assert it["inputs"]["rgb_front"].shape[0] == T and it["waypoints"].shape == (T, 5, 2)
+        assert it["end_labels"][-1] == 1 and it["instruction"]
+    junction = [it for it in items if it["route"] == jn][0]
+    assert junction["notices"], "the junction route's notice should reach the clip"
+
+
+def test_navigation_and_notice_lists(dataset):
+    root, _ = dataset
+    index = read_index(os.path.join(root, "dataset_index.txt"))
+    nav = read_navigation(os.path.join(root, "navigation_instruction_list.txt"))
+    by_route: dict[str, list] = {}
+    for e in nav:
+        by_route.setdefault(e["route_path"], []).append(e)
+        assert e["town_id"] == e["route_path"].split("/")[0] and e["weather_id"] == 0
+        assert e["route_frames"] == index[e["route_path"]]
+        assert isinstance(e["instruction_id"], int) and e["bad_case"] is False
+        if e["instruction_args"]:
+            assert str(e["instruction_args"][0]) in e["instruction"]
+    for route, es in by_route.items():          # contiguous segments covering the route
+        assert es[0]["start_frame"] == 0 and es[-1]["end_frame"] == index[route] - 1
+        for a, b in zip(es, es[1:]):
+            assert b["start_frame"] == a["end_frame"] + 1
+        m = _meas(root, route)
+        for e in es:                            # the instruction in force on each frame
+            assert {m[f]["instruction_id"] for f in range(e["start_frame"], e["end_frame"] + 1)
+                    } == {e["instruction_id"]}
+    hw = by_route[_route(*HIGHWAY[:2])]
+    assert len(hw) == 2 and hw[1]["instruction_id"] in (34, 36)          # lane change left
+    assert hw[0]["instruction_args"] == [30]                # "Keep going straight for 30 meters."
+    raw = json.load(open(os.path.join(root, "notice_instruction_list.json")))
+    assert list(raw) == [_route(*JUNCTION[:2])]
+    (n0,) = raw[_route(*JUNCTION[:2])]
+    assert set(n0) == {"frame_id", "instruction_id", "instruction_args", "instruction"}
+    assert 50 <= n0["instruction_id"] <= 59
+    assert read_notices(os.path.join(root, "notice_instruction_list.json"))[
+        _route(*JUNCTION[:2])] == [(n0["frame_id"], n0["instruction"])]
+
+
+def test_reader_targets_equal_driven_future_waypoints(dataset, cfg):
+    """gps = highway-env (x, y), theta = heading: the reader's CARLA-convention targets are
+    exactly sim.drive.future_waypoints of the driven trajectory."""
+    root, _ = dataset
+    checked = 0
+    for route in read_index(os.path.join(root, "dataset_index.txt")):
+        m = _meas(root, route)
+        g = read_measurements(os.path.join(root, route, "measurements_all.json"))
+        hist = [TickRecord(step=i, x=d["gps_x"], y=d["gps_y"], heading=d["theta"],
+                           speed=d["speed"], s=d["s"], steer=d["steer"],
+                           throttle=d["throttle"], brake=bool(d["brake"]))
+                for i, d in enumerate(m)]
+        n = len(m)
+        lateral = 0.0
+        for f in range(n):
+            t, valid = ego_targets(g["gps_x"], g["gps_y"], g["theta"], f, n)
+            fw = future_waypoints(hist, f)
+            if fw is None:
+                assert not valid.all()
+                continue
+            assert valid.all()
+            np.testing.assert_allclose(t, fw, atol=1e-5)
+            lateral = max(lateral, float(np.abs(fw[:, 0]).max()))
+            checked += 1
+            # the expert's plan points the same way as where the car really went
+            e = np.asarray(m[f]["waypoints"])
+            assert np.abs(e - fw).max() < 5.0
+            if abs(fw[-1, 0]) > 0.5 and abs(e[-1, 0]) > 0.5:
+                assert np.sign(fw[-1, 0]) == np.sign(e[-1, 0])
+        assert lateral > 0.3          # a real lateral motion was compared, not only straight
+    assert checked > 20
+    # … and through the dataset item itself (a reader that can use the recorded expert
+    # waypoints as targets is asked for the driven ones here, and checked on the recorded ones)
+    has_targets = "targets" in inspect.signature(LMDriveClipDataset).parameters
+    ds = LMDriveClipDataset(str(root), cfg, **({"targets": "driven"} if has_targets else {}))
+    it = ds[0]
+    m = _meas(root, it["route"])
+    hist = [TickRecord(i, d["gps_x"], d["gps_y"], d["theta"], d["speed"], d["s"], 0, 0, False)
+            for i, d in enumerate(m)]
+    for j, f in enumerate(it["frame_ids"].tolist()):
+        fw = future_waypoints(hist, f)
+        if fw is not None:
+            np.testing.assert_allclose(it["waypoints"][j].numpy(), fw, atol=1e-5)
+    if has_targets:
+        it = LMDriveClipDataset(str(root), cfg, targets="auto")[0]
+        want = np.array([m[f]["waypoints"] for f in it["frame_ids"].tolist()], np.float32)
+        np.testing.assert_array_equal(it["waypoints"].numpy(), want)
+
+
+def test_noise_perturbs_applied_control(dataset):
+    root, sums = dataset
+    total = 0
+    for s in sums:
+        (r,) = s["route_results"]
+        m = _meas(root, r["route"])
+        pert = [i for i, d in enumerate(m) if d["perturbed"]]
+        total += len(pert)
+        assert r["perturbed_frames"] == len(pert)
+        assert all(i >= C.NOISE_WARMUP_TICKS for i in pert)
+        assert all(m[i]["s"] < r["length_m"] - C.NOISE_END_M for i in pert)
+        for i in pert:
+            assert m[i]["steer"] != m[i]["expert_steer"]
+            assert abs(m[i]["steer"] - m[i]["expert_steer"]) <= 0.25 + 1e-6
+        for d in m:
+            if not d["perturbed"]:
+                assert (d["steer"], d["throttle"]) == (d["expert_steer"], d["expert_throttle"])
+    assert total > 0
+    # without noise nothing is perturbed (checked on the accumulation routes below too)
+
+
+def test_reproducible(dataset, spec, tmp_path):
+    root, _ = dataset
+    name, seed, m = HIGHWAY
+    C.collect(tmp_path, name, routes=1, seed=seed, sensor_spec=spec, noise=NOISE, route_m=m,
+              progress=False)
+    route = _route(name, seed)
+    a, b = _tree(os.path.join(root, route)), _tree(os.path.join(tmp_path, route))
+    assert sorted(a) == sorted(b) and len(a) > 10
+    diff = [k for k in a if not filecmp.cmp(a[k], b[k], shallow=False)]
+    assert diff == []
+    lines = lambda p, r: [ln for ln in open(p) if r in ln]   # noqa: E731
+    for fn in ("dataset_index.txt", "navigation_instruction_list.txt"):
+        assert lines(os.path.join(root, fn), route) == lines(os.path.join(tmp_path, fn), route)
+
+
+def test_accumulate_and_recollect(spec, tmp_path):
+    kw = dict(routes=1, sensor_spec=spec, noise=0.0, route_m=20.0, progress=False)
+    # a route we did not write (e.g. real LMDrive data) is kept through our rebuilds
+    foreign = tmp_path / "town01" / "route_0"
+    foreign.mkdir(parents=True)
+    (tmp_path / "dataset_index.txt").write_text("town01/route_0 7\n")
+    (tmp_path / "navigation_instruction_list.txt").write_text(json.dumps(
+        {"route_path": "town01/route_0", "start_frame": 0, "end_frame": 6,
+         "instruction": "Turn left."}) + "\n")
+    s0 = C.collect(tmp_path, "highway-follow", seed=0, **kw)
+    s1 = C.collect(tmp_path, "highway-follow", seed=1, **kw)
+    assert s0["perturbed_frames"] == s1["perturbed_frames"] == 0
+    index = read_index(tmp_path / "dataset_index.txt")
+    assert list(index) == ["town01/route_0", "highway-follow/seed00000",
+                           "highway-follow/seed00001"]
+    nav_before = (tmp_path / "navigation_instruction_list.txt").read_text()
+    meas_before = (tmp_path / "highway-follow/seed00001/measurements_all.json").read_bytes()
+    C.collect(tmp_path, "highway-follow", seed=1, **kw)            # the same route again
+    assert (tmp_path / "dataset_index.txt").read_text().splitlines() == [
+        "town01/route_0 7", "highway-follow/seed00000 " + str(index["highway-follow/seed00000"]),
+        "highway-follow/seed00001 " + str(index["highway-follow/seed00001"])]
+    assert (tmp_path / "navigation_instruction_list.txt").read_text() == nav_before
+    assert len(nav_before.splitlines()) == 3
+    assert (tmp_path / "highway-follow/seed00001/measurements_all.json").read_bytes() \
+        == meas_before
+    # no temporary directories are left behind
+    assert sorted(os.listdir(tmp_path / "highway-follow")) == ["seed00000", "seed00001"]
+    # a re-collect with a shorter route rewrites that route (no stale frames)
+    C.collect(tmp_path, "highway-follow", seed=1, **{**kw, "route_m": None}, max_steps=5)
+    assert read_index(tmp_path / "dataset_index.txt")["highway-follow/seed00001"] == 5
+    assert len(os.listdir(tmp_path / "highway-follow/seed00001/rgb_full")) == 5
+
+
+def test_workers_match_single_process(spec, tmp_path):
+    kw = dict(routes=2, seed=0, sensor_spec=spec, noise=NOISE, route_m=20.0, max_steps=12,
+              progress=False)
+    C.collect(tmp_path / "one", "highway-follow", workers=1, **kw)
+    s = C.collect(tmp_path / "two", "highway-follow", workers=2, **kw)
+    assert s["routes"] == 2 and s["workers"] == 2
+    a, b = _tree(tmp_path / "one"), _tree(tmp_path / "two")
+    assert sorted(a) == sorted(b)
+    assert [k for k in a if not filecmp.cmp(a[k], b[k], shallow=False)] == []
+
+
+@pytest.fixture
+def cli_main(monkeypatch):
+    """vldrive.cli imports collect / train / eval up front: stand in for the last two if they
+    are not written yet."""
+    import importlib
+    for mod in ("vldrive.train", "vldrive.evaluate"):
+        try:
+            importlib.import_module(mod)
+        except ModuleNotFoundError:
+            stub = types.ModuleType(mod)
+            stub.add_arguments = lambda p: None
+            stub.run = lambda args: 0
+            monkeypatch.setitem(sys.modules, mod, stub)
+    from vldrive.cli import main
+    return main
+
+
+def test_cli(cli_main, tmp_path, capsys):
+    out = tmp_path / "ds"
+    rc = cli_main(["collect", "--out", str(out), "--scenarios", "highway-follow",
+                   "--preset", PRESET, "--route-m", "20", "--max-steps", "8", "--seed", "4"])
+    assert rc == 0
+    assert (out / "dataset_index.txt").read_text() == "highway-follow/seed00004 8\n"
+    err = capsys.readouterr().err
+    assert "[collect] 1 routes, 8 frames" in err and "MB written" in err
+
+    assert cli_main(["collect", "--out", str(out), "--scenarios", "intersection,nowhere"]) == 2
+    err = capsys.readouterr().err
+    assert "--scenarios" in err and "'nowhere'" in err and "intersection-left" in err
+    for argv, flag in ((["--routes", "0"], "--routes"), (["--noise", "-1"], "--noise"),
+                       (["--workers", "0"], "--workers"), (["--quality", "0"], "--quality"),
+                       (["--route-m", "0"], "--route-m"), (["--preset", "nope"], "--preset"),
+                       (["--checkpoint", str(tmp_path / "none")], "--checkpoint")):
+        assert cli_main(["collect", "--out", str(out), "--scenarios", "highway-follow",
+                         *argv]) == 2, argv
+        assert flag in capsys.readouterr().err, argv
+
+
+def test_torch_free_with_checkpoint_config(tmp_path):
+    """The module (and a collect run reading a checkpoint's config.json) never imports torch:
+    `vldrive serve` sets OMP_WAIT_POLICY before torch is imported."""
+    ck = tmp_path / "ck"
+    ck.mkdir()
+    (ck / "config.json").write_text(json.dumps(
+        {"format": "vldrive-checkpoint", "version": 1,
+         "config": VLDriveConfig.from_name(PRESET).to_dict()}))
+    code = (
+        "import sys; import vldrive.data.collect as C\n"
+        "assert 'torch' not in sys.modules\n"
+        f"spec = C.resolve_sensor_spec(checkpoint={str(ck)!r})\n"
+        "assert spec['cameras']['front']['width'] == 200\n"
+        f"s = C.collect({str(tmp_path / 'ds')!r}, 'highway-follow', sensor_spec=spec, "
+        "max_steps=3, progress=False)\n"
+        "assert s['frames'] == 3\n"
+        "assert 'torch' not in sys.modules, 'torch imported'\n")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                       cwd=os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+    assert r.returncode == 0, r.stderr
