@@ -27,13 +27,22 @@ name                     env                 route
 intersection-left        intersection-v0     south approach → turn left  (destination o1)
 intersection-straight    intersection-v0     south approach → straight   (destination o2)
 intersection-right       intersection-v0     south approach → turn right (destination o3)
-highway-follow           highway-v0          keep the lane for ~220 m in moderate traffic
+highway-follow           highway-v0          keep the lane for ~220 m in moderate traffic [x]
 highway-lane-left        highway-v0          one lane change to the left on the navigator's cue
 highway-lane-right       highway-v0          one lane change to the right
-racetrack-follow         racetrack-v0        follow the ego's lane around the track (~220 m)
+racetrack-follow         racetrack-v0        follow the ego's lane around the track (~220 m) [x]
 roundabout-exit-1/2/3    roundabout-v0       enter from the south, leave at exit 1 (east),
                                              2 (north) or 3 (west), then 40 m of exit road
 =======================  ==================  ==============================================
+
+[x] extendable (``EXTENDABLE``): ``make_scenario(name, seed, route_m=M)`` with M above the
+default length (``DEFAULT_ROUTE_M``, 220 m) builds an M-metre route instead of cutting the
+default one.
+highway-v0's road is a 10 km straight, so the lane simply goes on, and the traffic is scaled to
+the route (the default's 12 vehicles span ~360 m ahead of the ego: a longer route gets more at
+the same density). racetrack-v0's lane chain ``a → b → … → i → a`` is a closed loop (348 m on
+lane 0, 382 m on lane 1), so a longer route laps the track; its IDM traffic laps with it. Every
+other scenario (and a route_m at or below the default) only truncates.
 
 roundabout-v0 fails at reset with a continuous action (its ``lane_change_reward`` evaluates
 ``action in [0, 2]`` on an ndarray); :func:`make_env` patches ``_rewards`` so a continuous action
@@ -56,7 +65,7 @@ from vldrive import instructions as I  # noqa: E402  (torch-free)
 
 __all__ = [
     "SCENARIOS", "GROUPS", "expand", "Route", "NavEvent", "MisleadWindow", "Scenario",
-    "make_scenario", "make_env", "SIM_HZ", "POLICY_HZ", "DT",
+    "make_scenario", "make_env", "SIM_HZ", "POLICY_HZ", "DT", "EXTENDABLE", "DEFAULT_ROUTE_M",
 ]
 
 SIM_HZ = 20          # highway-env simulation frequency
@@ -422,7 +431,12 @@ def _build_intersection(direction: str, seed: int, rng) -> Scenario:
                                             "zones": [(s_junction, s_exit)]})
 
 
-def _build_highway(kind: str, seed: int, rng) -> Scenario:
+DEFAULT_ROUTE_M = 220.0          # the nominal route length of the extendable scenarios
+_HIGHWAY_VEHICLES = 12             # … their traffic spans ~360 m (about 30 m per vehicle)
+
+
+def _build_highway(kind: str, seed: int, rng, length: float | None = None) -> Scenario:
+    """``length`` (highway-follow only) replaces the default 220 m route."""
     lanes = 4
     if kind == "follow":
         lane = int(rng.integers(lanes))
@@ -430,7 +444,10 @@ def _build_highway(kind: str, seed: int, rng) -> Scenario:
         lane = int(rng.integers(1, lanes))
     else:
         lane = int(rng.integers(0, lanes - 1))
-    env = make_env("highway-v0", {"lanes_count": lanes, "vehicles_count": 12,
+    extended = length is not None and length > DEFAULT_ROUTE_M
+    n_vehicles = (int(math.ceil(_HIGHWAY_VEHICLES * length / 360.0)) if extended
+                  else _HIGHWAY_VEHICLES)
+    env = make_env("highway-v0", {"lanes_count": lanes, "vehicles_count": n_vehicles,
                                   "vehicles_density": 0.7, "initial_lane_id": lane,
                                   "ego_spacing": 1.5})
     _reset(env, seed)
@@ -447,8 +464,8 @@ def _build_highway(kind: str, seed: int, rng) -> Scenario:
     x0 = float(ego.position[0])
     width = 4.0                                       # StraightLane.DEFAULT_WIDTH
     y0 = lane * width
-    length = 220.0
-    xs = np.arange(0.0, length + 1.0, 1.0)
+    length = float(length) if extended else DEFAULT_ROUTE_M
+    xs = np.arange(0.0, math.floor(length) + 1.0, 1.0)
     ys = np.full_like(xs, y0)
     events: list[NavEvent] = []
     mislead: list[MisleadWindow] = []
@@ -486,7 +503,8 @@ def _build_highway(kind: str, seed: int, rng) -> Scenario:
 _RACETRACK_CYCLE = ("a", "b", "c", "d", "e", "f", "g", "h", "i")
 
 
-def _build_racetrack(seed: int, rng) -> Scenario:
+def _build_racetrack(seed: int, rng, length: float | None = None) -> Scenario:
+    """``length`` replaces the default 220 m route (the lane chain loops: laps of the track)."""
     env = make_env("racetrack-v0", {"other_vehicles": 2})
     _reset(env, seed)
     ego = env.vehicle
@@ -495,7 +513,8 @@ def _build_racetrack(seed: int, rng) -> Scenario:
     li = ego.lane_index
     lane = net.get_lane(li)
     s0 = float(lane.local_coordinates(ego.position)[0])
-    length = 220.0
+    length = float(length) if length is not None and length > DEFAULT_ROUTE_M \
+        else DEFAULT_ROUTE_M
     pieces = [lane_points(lane, s0)]
     total = lane.length - s0
     k = _RACETRACK_CYCLE.index(li[0])
@@ -583,14 +602,29 @@ _BUILDERS: dict[str, Callable[[int, Any], Scenario]] = {
 }
 
 
+# builders that can make a route longer than DEFAULT_ROUTE_M: (seed, rng, length) → Scenario
+_EXTENDERS: dict[str, Callable[[int, Any, float], Scenario]] = {
+    "highway-follow": lambda seed, rng, m: _build_highway("follow", seed, rng, length=m),
+    "racetrack-follow": lambda seed, rng, m: _build_racetrack(seed, rng, length=m),
+}
+EXTENDABLE = tuple(_EXTENDERS)
+
+
 def make_scenario(name: str, seed: int = 0, route_m: float | None = None) -> Scenario:
     """Build scenario ``name`` with ``seed`` (the environment's reset seed, the traffic, the
     paraphrases and every random choice of the script): deterministic. ``route_m`` cuts the
-    route to its first metres (quick smoke runs; events beyond the cut never fire)."""
+    route to its first metres (quick smoke runs; events beyond the cut never fire); for an
+    ``EXTENDABLE`` scenario a ``route_m`` above ``DEFAULT_ROUTE_M`` builds a route that long
+    instead (the racetrack's smoothing leaves it a few metres shorter), with its script and
+    traffic scaled to it — a different route from the default one of the same seed."""
     if name not in _BUILDERS:
         raise ValueError(f"scenario: unknown scenario {name!r} (known: {', '.join(SCENARIOS)})")
     rng = np.random.default_rng([int(seed), SCENARIOS.index(name)])
-    sc = _BUILDERS[name](int(seed), rng)
+    if route_m is not None and route_m > DEFAULT_ROUTE_M and name in _EXTENDERS:
+        sc = _EXTENDERS[name](int(seed), rng, float(route_m))
+        sc.info["route_m"] = float(route_m)
+    else:
+        sc = _BUILDERS[name](int(seed), rng)
     if route_m is not None and route_m < sc.route.length:
         sc.route = sc.route.truncated(float(route_m))
     return sc
