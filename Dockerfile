@@ -77,9 +77,13 @@ ENV PATH=/opt/venv/bin:$PATH \
     OMP_WAIT_POLICY=PASSIVE \
     OMP_NUM_THREADS=2 \
     MKL_NUM_THREADS=2 \
-    VLDRIVE_THREADS=2
+    VLDRIVE_THREADS=2 \
+    VLDRIVE_DEFAULT_CHECKPOINT=/opt/vldrive/checkpoints/vldrive-mini
 
 COPY --from=builder /opt/venv /opt/venv
+# the shipped default model (`make model` output, committed): what `vldrive serve` loads when
+# no checkpoint is named
+COPY checkpoints/vldrive-mini /opt/vldrive/checkpoints/vldrive-mini
 
 # Unprivileged user with a fixed uid (10001) so volume permissions are predictable.
 # /reports is where `vldrive-sim load --report /reports` writes; a fresh named volume mounted

@@ -4,7 +4,7 @@ VENV    := .venv
 VPY     := $(VENV)/bin/python
 STAMP   := $(VENV)/.installed
 
-.PHONY: setup serve test bench clean
+.PHONY: setup serve test bench model eval clean
 
 $(STAMP): pyproject.toml protos/vldrive/v1/policy.proto
 	$(PY) -m venv $(VENV)
@@ -28,6 +28,17 @@ serve: $(STAMP)
 test: $(STAMP)
 	@scripts/ensure-test-tools.sh
 	$(VPY) -m pytest
+
+# The default model (checkpoints/vldrive-mini, committed): rebuilt from scratch by the
+# project's own collect + train (scripts/make-model.sh, ~40 min on 2 cores) when missing.
+MODEL := checkpoints/vldrive-mini/config.json
+model: $(MODEL)
+$(MODEL): | $(STAMP)
+	scripts/make-model.sh
+
+# Closed-loop evaluation of the default model on the tiny split (bench/results/closed_loop.md)
+eval: $(STAMP)
+	$(VPY) -m vldrive.cli eval --split tiny
 
 bench: $(STAMP)
 	$(VPY) bench/model_step.py

@@ -24,7 +24,7 @@ services:
       - "8000:8000"                 # HTTP: REST, /livez, /readyz
       - "50051:50051"               # gRPC
     environment:
-      VLDRIVE_PRESET: ${VLDRIVE_PRESET:-vldrive-small}
+      VLDRIVE_PRESET: ${VLDRIVE_PRESET:-vldrive-mini}
       VLDRIVE_DTYPE: ${VLDRIVE_DTYPE:-fp32}
       # threads = the CPUs this container really gets (os.cpu_count() in a container is the
       # host's count); torch on 2 threads collapses on small ops when another busy process

@@ -176,6 +176,17 @@ class SensorCodec:
         ``rgb_front (3,F,F)``, ``rgb_left/right/rear/center (3,S,S)`` float32 normalised,
         ``lidar (P,4)`` float32, ``num_points`` int64 scalar, ``velocity`` float32 scalar.
         ``seed`` (an int) drives the LiDAR subsampling only."""
+        c = self.decode_crops(frame, seed)
+        out = {k: self.normalise(v) for k, v in c.items() if k.startswith("rgb_")}
+        out["lidar"] = torch.from_numpy(c["lidar"])
+        out["num_points"] = torch.tensor(c["lidar"].shape[0], dtype=torch.int64)
+        out["velocity"] = torch.tensor(c["speed"], dtype=torch.float32)
+        return out
+
+    def decode_crops(self, frame: FrameInput, seed: int) -> dict:
+        """As :meth:`decode` before normalisation: ``rgb_*`` (H, W, 3) uint8 crops, ``lidar``
+        (P, 4) float32 filtered points, ``speed`` float. (The training frame store keeps these,
+        4× smaller than the normalised floats, and normalises exactly at load.)"""
         cameras = self._check_views(frame.cameras)
         speed = self._check_speed(frame.speed)
         points = self._check_lidar(frame.lidar)
@@ -185,21 +196,22 @@ class SensorCodec:
             self._load(v, opened[v])
 
         front = opened["front"]
-        out = {
-            "rgb_front": self._normalise(
-                front.resize(self.front_resize_wh, Image.Resampling.BILINEAR)
-                .crop(self.front_box)),
-        }
+        out = {"rgb_front": np.asarray(front.resize(self.front_resize_wh,
+                                                    Image.Resampling.BILINEAR)
+                                       .crop(self.front_box))}
         for v in ("left", "right", "rear"):
-            out[f"rgb_{v}"] = self._normalise(
-                opened[v].resize(self.side_resize_wh, Image.Resampling.BILINEAR)
-                .crop(self.side_box))
-        out["rgb_center"] = self._normalise(front.crop(self.center_box))
-        pts = self._filter_lidar(points, seed)
-        out["lidar"] = torch.from_numpy(pts)
-        out["num_points"] = torch.tensor(pts.shape[0], dtype=torch.int64)
-        out["velocity"] = torch.tensor(speed, dtype=torch.float32)
+            out[f"rgb_{v}"] = np.asarray(opened[v].resize(self.side_resize_wh,
+                                                          Image.Resampling.BILINEAR)
+                                         .crop(self.side_box))
+        out["rgb_center"] = np.asarray(front.crop(self.center_box))
+        out["lidar"] = self._filter_lidar(points, seed)
+        out["speed"] = speed
         return out
+
+    @property
+    def lut(self) -> np.ndarray:
+        """(3, 256) float32: uint8 value → normalised value, per channel."""
+        return self._lut
 
     @staticmethod
     def collate(frames: Sequence[Mapping[str, torch.Tensor]]) -> dict[str, torch.Tensor]:
@@ -318,13 +330,12 @@ class SensorCodec:
                           "cannot decode image (expected JPEG or PNG)") from None
 
     # ---- pre-processing ------------------------------------------------------------------
-    def _normalise(self, im: Image.Image) -> torch.Tensor:
-        """PIL RGB crop → (3, H, W) float32: ToTensor (/255) then ImageNet Normalize.
+    def normalise(self, a: np.ndarray) -> torch.Tensor:
+        """(H, W, 3) uint8 crop → (3, H, W) float32: ToTensor (/255) then ImageNet Normalize.
 
         Done with numpy table look-ups rather than torch ops: the result is bit-identical,
         and small torch ops can stall for milliseconds on OpenMP threads when the cores are
         busy (the model runs beside the codec)."""
-        a = np.asarray(im)                                         # (H, W, 3) uint8
         out = np.empty((3,) + a.shape[:2], dtype=np.float32)
         for c in range(3):
             np.take(self._lut[c], a[:, :, c], out=out[c])

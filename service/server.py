@@ -17,6 +17,8 @@ from vldrive.config import VLDriveConfig
 from vldrive.model import VLDrive
 from vldrive.tokenizer import default_tokenizer
 
+from vldrive.config import default_checkpoint
+
 from .engine import Engine
 from .grpc_server import build_server, set_serving
 from .metrics import Metrics
@@ -26,15 +28,25 @@ from .settings import ServerSettings
 log = logging.getLogger("vldrive.server")
 
 
+def resolve_checkpoint(s: ServerSettings) -> str | None:
+    """--checkpoint DIR; none given: the shipped default model (checkpoints/vldrive-mini) if
+    present; ``--checkpoint none``: no checkpoint (the preset with random weights)."""
+    if s.checkpoint and s.checkpoint.lower() == "none":
+        return None
+    return s.checkpoint or default_checkpoint()
+
+
 def load_model(s: ServerSettings):
-    if s.checkpoint:
-        model, tok = load_checkpoint(s.checkpoint, dtype=s.dtype)
-        log.info("loaded checkpoint %s (%s, %s)", s.checkpoint, model.cfg.name, s.dtype)
+    ckpt = resolve_checkpoint(s)
+    if ckpt:
+        model, tok = load_checkpoint(ckpt, dtype=s.dtype)
+        log.info("loaded checkpoint %s (%s, %s)", ckpt, model.cfg.name, s.dtype)
     else:
         torch.manual_seed(s.seed)
         model = VLDrive(VLDriveConfig.from_name(s.preset)).to(parse_dtype(s.dtype)).eval()
         tok = default_tokenizer()
-        log.warning("no checkpoint given: %s with RANDOM weights (seed %d)", s.preset, s.seed)
+        log.warning("no checkpoint: %s with RANDOM weights (seed %d); `make model` builds the "
+                    "default model", s.preset, s.seed)
     return model, tok
 
 

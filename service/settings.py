@@ -9,8 +9,10 @@ from dataclasses import dataclass, fields
 
 @dataclass
 class ServerSettings:
-    preset: str = "vldrive-small"
-    checkpoint: str | None = None        # a checkpoint directory; overrides preset
+    preset: str = "vldrive-mini"         # random weights: only with no checkpoint at all
+    # a checkpoint directory; unset = the shipped default model (checkpoints/vldrive-mini,
+    # built by `make model`) when present, else `preset` at random; "none" forces the preset
+    checkpoint: str | None = None
     dtype: str = "fp32"
     host: str = "127.0.0.1"
     http_port: int = 8000

@@ -306,12 +306,60 @@ def _roundabout_rewards(self, action):
             "lane_change_reward": 0.0, "on_road_reward": float(self.vehicle.on_road)}
 
 
+_PRISTINE: dict | None = None
+
+
+def reset_behaviour_constants() -> None:
+    """Restore the class-level constants of highway-env's behaviour models.
+
+    ``IntersectionEnv._make_vehicles`` sets ``DISTANCE_WANTED``, ``COMFORT_ACC_MAX`` and
+    ``COMFORT_ACC_MIN`` on the IDMVehicle CLASS, so every later highway / racetrack /
+    roundabout route in the same process drives slightly different traffic: a route's bytes
+    would depend on what ran before it in that process (the order of scenarios, which worker
+    got which route). :func:`make_env` calls this before building every environment. The pristine values come from a private, fresh execution of the module's
+    source, so they are right even if an intersection ran before this module was imported."""
+    global _PRISTINE
+    import importlib
+    import importlib.util
+    name = "highway_env.vehicle.behavior"
+    real = importlib.import_module(name)
+    if _PRISTINE is None:
+        spec = importlib.util.find_spec(name)
+        fresh = importlib.util.module_from_spec(spec)      # not registered in sys.modules
+        spec.loader.exec_module(fresh)
+        _PRISTINE = {}
+        for cname, fcls in vars(fresh).items():
+            rcls = getattr(real, cname, None)
+            if isinstance(fcls, type) and isinstance(rcls, type) \
+                    and fcls.__module__ == fresh.__name__:
+                _PRISTINE[cname] = {k: v for k, v in vars(fcls).items()
+                                    if k.isupper() and isinstance(v, (int, float, tuple, str))}
+    for cname, attrs in _PRISTINE.items():
+        cls = getattr(real, cname)
+        for k, v in attrs.items():
+            if vars(cls).get(k, object()) != v:
+                setattr(cls, k, v)
+
+
+class _UnreadObservation:
+    """Stands in for an environment's observation: nothing here reads highway-env's
+    observations (the sensors come from sim.sensors), and building the Kinematics one
+    (a pandas frame per tick) cost ~12 ms of every ~36 ms collection tick."""
+
+    def __init__(self, space):
+        self._zeros = np.zeros(space.shape, dtype=space.dtype)
+
+    def __call__(self):
+        return self._zeros
+
+
 def make_env(env_id: str, config: dict):
     """Create an unwrapped highway-env environment (offscreen, no render mode) with
     ``config`` merged over the common 10 Hz continuous-control settings."""
     import gymnasium as gym
     import highway_env  # noqa: F401  (registers the environments)
 
+    reset_behaviour_constants()
     cfg = _base_config()
     for k, v in config.items():
         if isinstance(v, dict) and isinstance(cfg.get(k), dict):
@@ -333,6 +381,7 @@ def _reset(env, seed: int):
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         env.reset(seed=seed)
+    env.observation_type.observe = _UnreadObservation(env.observation_space)
 
 
 def _place_ego(env, lane_index, longitudinal: float, speed: float) -> None:

@@ -9,7 +9,6 @@ import json
 import os
 import subprocess
 import sys
-import types
 
 import numpy as np
 import pytest
@@ -269,18 +268,7 @@ def test_workers_match_single_process(spec, tmp_path):
 
 
 @pytest.fixture
-def cli_main(monkeypatch):
-    """vldrive.cli imports collect / train / eval up front: stand in for the last two if they
-    are not written yet."""
-    import importlib
-    for mod in ("vldrive.train", "vldrive.evaluate"):
-        try:
-            importlib.import_module(mod)
-        except ModuleNotFoundError:
-            stub = types.ModuleType(mod)
-            stub.add_arguments = lambda p: None
-            stub.run = lambda args: 0
-            monkeypatch.setitem(sys.modules, mod, stub)
+def cli_main():
     from vldrive.cli import main
     return main
 

@@ -351,7 +351,7 @@ def test_docker_compose_config_accepts_the_file():
     server = cfg["services"]["server"]
     assert {("8000", "8000"), ("50051", "50051")} <= _ports(server)
     assert any("/readyz" in part for part in server["healthcheck"]["test"])
-    assert _env(server)["VLDRIVE_PRESET"] == "vldrive-small"
+    assert _env(server)["VLDRIVE_PRESET"] == "vldrive-mini"
     assert cfg["services"]["loadtest"]["depends_on"]["server"]["condition"] == "service_healthy"
     assert cfg["services"]["loadtest"]["profiles"] == ["loadtest"]
 

@@ -26,18 +26,27 @@ def memory_average(history: torch.Tensor | None, current: torch.Tensor) -> torch
     return history.float().mean(dim=0).to(current.dtype)
 
 
-def clip_memory_average(feats: torch.Tensor, z: int) -> torch.Tensor:
-    """feats (B, T, N, C) consecutive frames → B_avg (B, T, N, C) with the rule above."""
+def clip_memory_average(feats: torch.Tensor, z: int,
+                        valid: torch.Tensor | None = None) -> torch.Tensor:
+    """feats (B, T, N, C) consecutive frames → B_avg (B, T, N, C) with the rule above.
+
+    valid (B, T) bool marks real frames when clips are left-padded to a common T: padding
+    never enters a bank (each clip's bank starts empty at its first real frame)."""
     B, T, N, C = feats.shape
     f32 = feats.float()                     # running sums in fp32 even for a bf16 model
+    if valid is None:
+        valid = torch.ones(B, T, dtype=torch.bool, device=feats.device)
+    w = valid.to(torch.float32)                                         # (B, T)
+    f32 = f32 * w[:, :, None, None]
     csum = torch.cumsum(f32, dim=1)                                     # (B, T, N, C)
     csum = torch.cat([f32.new_zeros(B, 1, N, C), csum], dim=1)          # csum[t] = Σ_{<t}
+    ccount = torch.cat([w.new_zeros(B, 1), torch.cumsum(w, dim=1)], dim=1)   # (B, T+1)
     t = torch.arange(T, device=feats.device)
     lo = (t - z).clamp(min=0)
-    count = (t - lo).to(feats.dtype)                                    # frames in the bank
+    count = ccount[:, t] - ccount[:, lo]                                # (B, T) frames in the bank
     window_sum = csum[:, t] - csum[:, lo]                               # (B, T, N, C)
-    avg = (window_sum / count.clamp(min=1)[None, :, None, None]).to(feats.dtype)
-    return torch.where((count == 0)[None, :, None, None], feats, avg)
+    avg = (window_sum / count.clamp(min=1)[:, :, None, None]).to(feats.dtype)
+    return torch.where((count == 0)[:, :, None, None], feats, avg)
 
 
 class QFormerLayer(nn.Module):

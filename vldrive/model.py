@@ -192,12 +192,15 @@ class VLDrive(nn.Module):
     # ------------------------------------------------------------------ training / reference
     def forward_clip(self, feats: torch.Tensor, texts: list[list[tuple[int, list[int]]]],
                      lm_frames: torch.Tensor | None = None, sample: bool | None = None,
-                     window: int | None = None) -> ClipOutput:
+                     window: int | None = None,
+                     frame_valid: torch.Tensor | None = None) -> ClipOutput:
         """feats (B, T, N, C) encoder features of consecutive frames (the memory-bank rate).
 
         texts[b]: text segments (arrival frame, token ids) in arrival order; the instruction
         first (arrival 0). lm_frames (B, T) bool: frames that enter the LM sequence (default all).
         sample: Gumbel sampling for the keep mask (default: self.training).
+        frame_valid (B, T) bool: clips of different lengths left-padded to T; padding enters
+        neither the memory bank nor the LM (it should also be False in lm_frames).
         """
         B, T, N, C = feats.shape
         sample = self.training if sample is None else sample
@@ -205,7 +208,9 @@ class VLDrive(nn.Module):
         if lm_frames is None:
             lm_frames = torch.ones(B, T, dtype=torch.bool, device=feats.device)
         feats = feats.to(self.dtype)
-        mem_avg = clip_memory_average(feats, self.cfg.mefa.memory_frames)
+        if frame_valid is not None:
+            lm_frames = lm_frames & frame_valid
+        mem_avg = clip_memory_average(feats, self.cfg.mefa.memory_frames, frame_valid)
         flat = feats.reshape(B * T, N, C)
         fv, idx, valid, counts, mask, log_probs = self.connect(
             flat, mem_avg.reshape(B * T, N, C), sample)

@@ -63,7 +63,7 @@ always hold the expert's plan from the current (possibly off-course) state: reco
 Reproducible: the same command writes byte-identical files (JPEG, npy, JSON), and a route's
 files do not depend on the other routes of the run or on ``--workers``: highway-env's
 intersection env changes IDMVehicle's class constants for every later env in the process, so
-they are reset to highway-env's own values before and after each route. ``--workers K``
+``sim.scenarios.make_env`` resets them to highway-env's own values before every environment. ``--workers K``
 collects routes in K spawned processes (torch-free). Progress: a tqdm bar over routes on stderr,
 then a one-line summary. Python API: :func:`collect`.
 """
@@ -205,7 +205,6 @@ def collect_route(root: str, scenario: str, seed: int, sensor_spec: dict | None 
     os.makedirs(os.path.join(tmp, "rgb_full"))
     os.makedirs(os.path.join(tmp, "lidar"))
 
-    _reset_highway_env_classes()
     sim = VehicleSim(scenario, int(seed), sensor_spec, notices=bool(notices), route_m=route_m)
     route = sim.route
     rng = np.random.default_rng([int(seed), SCENARIOS.index(scenario), 0xDA27])
@@ -273,8 +272,6 @@ def collect_route(root: str, scenario: str, seed: int, sensor_spec: dict | None 
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
-    finally:
-        _reset_highway_env_classes()
 
     n = len(meas)
     res = sim.result()
@@ -330,41 +327,6 @@ def collect_route(root: str, scenario: str, seed: int, sensor_spec: dict | None 
 def _camera_sizes(spec: dict | None) -> dict:
     from sim.sensors import camera_sizes
     return {v: list(wh) for v, wh in camera_sizes(spec).items()}
-
-
-_PRISTINE: dict | None = None
-
-
-def _reset_highway_env_classes() -> None:
-    """Restore the class-level constants of highway-env's behaviour models.
-
-    ``IntersectionEnv._make_vehicles`` sets ``DISTANCE_WANTED``, ``COMFORT_ACC_MAX`` and
-    ``COMFORT_ACC_MIN`` on the IDMVehicle CLASS, so every later highway / racetrack /
-    roundabout route in the same process drives slightly different traffic: a route's bytes
-    would depend on what ran before it in that process (the order of scenarios, which worker
-    got which route). The pristine values come from a private, fresh execution of the module's
-    source, so they are right even if an intersection ran before this module was imported."""
-    global _PRISTINE
-    import importlib
-    import importlib.util
-    name = "highway_env.vehicle.behavior"
-    real = importlib.import_module(name)
-    if _PRISTINE is None:
-        spec = importlib.util.find_spec(name)
-        fresh = importlib.util.module_from_spec(spec)      # not registered in sys.modules
-        spec.loader.exec_module(fresh)
-        _PRISTINE = {}
-        for cname, fcls in vars(fresh).items():
-            rcls = getattr(real, cname, None)
-            if isinstance(fcls, type) and isinstance(rcls, type) \
-                    and fcls.__module__ == fresh.__name__:
-                _PRISTINE[cname] = {k: v for k, v in vars(fcls).items()
-                                    if k.isupper() and isinstance(v, (int, float, tuple, str))}
-    for cname, attrs in _PRISTINE.items():
-        cls = getattr(real, cname)
-        for k, v in attrs.items():
-            if vars(cls).get(k, object()) != v:
-                setattr(cls, k, v)
 
 
 def _collect_task(task: dict) -> dict:

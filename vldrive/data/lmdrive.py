@@ -17,7 +17,11 @@ Layout under ``root``:
 
 ``measurements_all.json`` is a JSON list with one dict per frame (index = frame id) holding at
 least gps_x, gps_y, theta, speed (x_command, y_command, throttle, steer, brake are carried but
-unused here). A dict of equal-length lists (column form) is accepted too.
+unused here). A dict of equal-length lists (column form) is accepted too. An optional per-frame
+``waypoints`` entry (K×[x, y], model frame) holds waypoint targets recorded by the data's driver
+(``vldrive collect`` writes its expert's plan there, which stays on the route when the driven
+car was perturbed); ``targets="auto"`` uses them when every frame has them, ``"driven"`` always
+uses the driven future below.
 
 Clip sampling: dataset frames ``end_frame, end_frame − stride, …`` not before ``start_frame``,
 at most ``max_frames`` of them, in time order (``end_frame`` is inclusive). A clip longer than
@@ -58,7 +62,7 @@ from vldrive import instructions
 from vldrive.config import VLDriveConfig
 
 __all__ = ["LMDriveClipDataset", "read_index", "read_navigation", "read_notices",
-           "read_measurements", "ego_targets", "split_rgb_full"]
+           "read_measurements", "ego_targets", "frame_targets", "split_rgb_full"]
 
 WAYPOINT_STEP = 5          # dataset frames between waypoints (0.5 s at 10 Hz)
 _NAV_KEYS = ("route_path", "start_frame", "end_frame", "instruction")
@@ -163,7 +167,8 @@ def _render(instruction_id: int, args: Any) -> str:
 
 def read_measurements(path: str) -> dict[str, np.ndarray]:
     """``measurements_all.json`` (list of per-frame dicts, or dict of lists) →
-    {gps_x, gps_y, theta, speed: float64 arrays (n_frames,)}."""
+    {gps_x, gps_y, theta, speed: float64 arrays (n_frames,)} (+ ``waypoints`` (n_frames, K, 2)
+    float32 when every frame records them)."""
     with open(path, encoding="utf-8") as f:
         data = _parse_json(f.read(), path)
     out = {}
@@ -193,7 +198,25 @@ def read_measurements(path: str) -> dict[str, np.ndarray]:
     n = {len(a) for a in out.values()}
     if len(n) != 1:
         raise ValueError(f"{path}: columns have different lengths")
+    if isinstance(data, list) and data and all("waypoints" in d for d in data):
+        try:
+            w = np.asarray([d["waypoints"] for d in data], dtype=np.float32)
+        except (TypeError, ValueError):
+            raise ValueError(f"{path}: waypoints must be K x 2 numbers per frame") from None
+        if w.ndim != 3 or w.shape[2] != 2 or not np.isfinite(w).all():
+            raise ValueError(f"{path}: waypoints must be K x 2 finite numbers per frame, "
+                             f"got shape {w.shape}")
+        out["waypoints"] = w
     return out
+
+
+def frame_targets(m: dict[str, np.ndarray], frame: int, n_frames: int, k: int,
+                  targets: str = "auto") -> tuple[np.ndarray, np.ndarray]:
+    """Waypoint targets (k, 2) and validity (k,) of one frame: the recorded ``waypoints`` when
+    present and ``targets == "auto"`` (always valid), else :func:`ego_targets`."""
+    if targets == "auto" and "waypoints" in m and m["waypoints"].shape[1] >= k:
+        return m["waypoints"][frame, :k].copy(), np.ones(k, dtype=bool)
+    return ego_targets(m["gps_x"], m["gps_y"], m["theta"], frame, n_frames, k)
 
 
 def ego_targets(gps_x, gps_y, theta, frame: int, n_frames: int, k: int = 5,
@@ -244,9 +267,12 @@ class LMDriveClipDataset(Dataset):
     """
 
     def __init__(self, root: str, cfg: VLDriveConfig, max_frames: int = 40,
-                 frame_stride: int = 2, skip_bad_cases: bool = True):
+                 frame_stride: int = 2, skip_bad_cases: bool = True, targets: str = "auto"):
         if max_frames < 1 or frame_stride < 1:
             raise ValueError("max_frames and frame_stride must be >= 1")
+        if targets not in ("auto", "driven"):
+            raise ValueError(f"targets: must be 'auto' or 'driven', got {targets!r}")
+        self.targets = targets
         self.root = str(root)
         self.cfg = cfg
         self.max_frames = int(max_frames)
@@ -315,7 +341,7 @@ class LMDriveClipDataset(Dataset):
         decoded, wps, valid = [], [], []
         for f in frames:
             decoded.append(self._frame(route, f, m["speed"][f]))
-            w, v = ego_targets(m["gps_x"], m["gps_y"], m["theta"], f, n, self.k)
+            w, v = frame_targets(m, f, n, self.k, self.targets)
             wps.append(w)
             valid.append(v)
         T = len(frames)

@@ -1,0 +1,32 @@
+#!/usr/bin/env bash
+# Build the shipped default model, checkpoints/vldrive-mini, from nothing but this repository:
+# the simulator's expert collects the data, then the two training stages run. Every seed is
+# fixed, so the same commands give the same data (byte for byte) and, on the same machine and
+# torch build, the same weights. `make model` runs this when the checkpoint is missing.
+#   MODEL_WORK   where the data and the runs go (default .cache/model; ~4 GB)
+#   MODEL_OUT    the checkpoint directory written at the end (default checkpoints/vldrive-mini)
+set -euo pipefail
+cd "$(dirname "$0")/.."
+PY=${PY:-.venv/bin/python}
+WORK=${MODEL_WORK:-.cache/model}
+OUT=${MODEL_OUT:-checkpoints/vldrive-mini}
+DATA="$WORK/data"
+export OMP_WAIT_POLICY=PASSIVE
+start=$(date +%s)
+
+# 1. data: route seeds 0… (evaluation uses seeds >= 100000), DART-style steering noise
+for spec in intersection:24 roundabout:6 highway:4 racetrack:4; do
+  "$PY" -m vldrive.cli collect --out "$DATA" --scenarios "${spec%%:*}" --routes "${spec##*:}" \
+      --seed 0 --noise 0.5 --workers 2 --preset vldrive-mini
+done
+
+# 2. encoder pre-training (per frame, command-conditioned waypoints), seed 0
+"$PY" -m vldrive.cli train --recipe mini-encoder --data "$DATA" --out "$WORK/encoder" --seed 0
+
+# 3. CCDP + MEFA + LM + heads on clips, frozen encoder through the feature cache, seed 0
+"$PY" -m vldrive.cli train --recipe mini-lm --data "$DATA" --out "$WORK/lm" --seed 0 \
+    --init "$WORK/encoder/model" --export "$OUT"
+
+cp "$WORK/lm/loss.png" "$OUT/loss-lm.png" 2>/dev/null || true
+cp "$WORK/encoder/loss.png" "$OUT/loss-encoder.png" 2>/dev/null || true
+echo "default model written to $OUT in $(( $(date +%s) - start )) s"

@@ -1,0 +1,138 @@
+"""vldrive train on a tiny dataset in LMDrive's layout: both stages lower the loss, write loadable
+checkpoints, resume where they stopped; the frame store and feature cache are exact."""
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from dataset_helpers import write_dataset
+from vldrive.checkpoint import load_checkpoint
+from vldrive.config import VLDriveConfig
+from vldrive.data.features import build_feature_cache
+from vldrive.data.frames import build_frame_store, to_encoder_inputs
+from vldrive.data.lmdrive import LMDriveClipDataset
+from vldrive.train import TRAIN_PRESETS, TrainConfig, train
+
+
+@pytest.fixture(scope="module")
+def cfg():
+    return VLDriveConfig.from_name("vldrive-tiny")
+
+
+@pytest.fixture(scope="module")
+def root(tmp_path_factory, cfg):
+    return write_dataset(tmp_path_factory.mktemp("lmdrive"), cfg)
+
+
+def _tc(root, out, recipe, **kw):
+    return TrainConfig(data=str(root), out=str(out), val_fraction=0.5,
+                       **{**TRAIN_PRESETS[recipe], **kw})
+
+
+def test_frame_store_equals_the_reader(root, cfg):
+    store = build_frame_store(str(root), cfg, progress=False)
+    ds = LMDriveClipDataset(str(root), cfg, max_frames=40, frame_stride=1)
+    item = ds[0]                                   # route a, frames 0…29
+    ra = store.route_no["routes/a"]
+    frames = item["frame_ids"].tolist()
+    from service.codec import SensorCodec
+    x = to_encoder_inputs(store.batch([(ra, f) for f in frames]), SensorCodec(cfg).lut)
+    for k in ("rgb_front", "rgb_left", "rgb_right", "rgb_rear", "rgb_center", "velocity"):
+        assert torch.equal(x[k], item["inputs"][k]), k
+    e = cfg.encoder
+    for i in range(len(frames)):                 # the store keeps the in-range points, float16
+        p = item["inputs"]["lidar"][i, :int(item["inputs"]["num_points"][i])].numpy()
+        inr = ((p[:, 0] >= e.lidar_x_range[0]) & (p[:, 0] < e.lidar_x_range[1])
+               & (p[:, 1] >= e.lidar_y_range[0]) & (p[:, 1] < e.lidar_y_range[1]))
+        got = x["lidar"][i, :int(x["num_points"][i])].numpy()
+        np.testing.assert_array_equal(got, p[inr].astype(np.float16).astype(np.float32))
+    np.testing.assert_allclose(np.asarray(store.routes[ra].waypoints[frames]),
+                               item["waypoints"].numpy())
+    # a second build reuses every route (nothing rewritten)
+    mtime = (store.path + "/routes__a/front.npy")
+    before = __import__("os").stat(mtime).st_mtime_ns
+    build_frame_store(str(root), cfg, progress=False)
+    assert __import__("os").stat(mtime).st_mtime_ns == before
+
+
+def test_feature_cache_equals_the_encoder(root, cfg):
+    from service.codec import SensorCodec
+    from vldrive.encoder import LMDriveEncoder
+    torch.manual_seed(0)
+    enc = LMDriveEncoder(cfg.encoder).eval()
+    store = build_frame_store(str(root), cfg, progress=False)
+    lut = SensorCodec(cfg).lut
+    cache = build_feature_cache(store, enc, lut, batch=7, progress=False)
+    rb = store.route_no["routes/b"]
+    frames = np.arange(3, 11)
+    with torch.no_grad():
+        ref = enc(to_encoder_inputs(store.batch([(rb, int(f)) for f in frames]), lut))
+    torch.testing.assert_close(cache.clip(rb, frames), ref.half().float(), rtol=0, atol=0)
+    with torch.no_grad():                       # other weights → another cache
+        enc.velocity_fc.bias.add_(1.0)
+    assert build_feature_cache(store, enc, lut, progress=False).key != cache.key
+
+
+def test_encoder_stage_lowers_loss_and_resumes(root, tmp_path):
+    out = tmp_path / "enc"
+    res = train(_tc(root, out, "tiny-encoder"), progress=False)
+    hist = json.loads((out / "history.json").read_text())
+    first = np.mean([r["loss"] for r in hist["train"][:4]])
+    last = np.mean([r["loss"] for r in hist["train"][-4:]])
+    assert last < 0.7 * first, (first, last)
+    model, tok = load_checkpoint(res["out"])
+    assert model.cfg.name == "vldrive-tiny" and (out / "loss.png").stat().st_size > 1000
+    # resume: 10 steps, stop, resume to 20 == 20 steps straight
+    a = tmp_path / "a"
+    train(_tc(root, a, "tiny-encoder"), progress=False, stop_at=10)
+    assert json.loads((a / "ckpt" / "trainer.json").read_text())["step"] == 10
+    train(_tc(root, a, "tiny-encoder"), progress=False)
+    h_a = json.loads((a / "history.json").read_text())["train"]
+    assert [r["step"] for r in h_a] == list(range(1, 21))
+    np.testing.assert_allclose([r["loss"] for r in h_a], [r["loss"] for r in hist["train"]],
+                               rtol=1e-4)
+
+
+def test_lm_stage_lowers_loss_writes_loadable_checkpoint_and_resumes(root, tmp_path):
+    enc = train(_tc(root, tmp_path / "enc", "tiny-encoder", steps=4), progress=False)
+    out = tmp_path / "lm"
+    res = train(_tc(root, out, "tiny-lm", init=enc["out"]), progress=False)
+    hist = json.loads((out / "history.json").read_text())
+    first = np.mean([r["loss"] for r in hist["train"][:4]])
+    last = np.mean([r["loss"] for r in hist["train"][-4:]])
+    assert last < first, (first, last)
+    for k in ("waypoint_l1", "end_acc", "kept_ratio", "keep_target"):
+        assert k in hist["val"][-1]
+    model, tok = load_checkpoint(res["out"])          # serving checkpoint: no training branch
+    assert model.reconstructor is None
+    e0, _ = load_checkpoint(enc["out"])                # the encoder stayed frozen
+    for (k, v), (k2, v2) in zip(model.encoder.state_dict().items(),
+                                e0.encoder.state_dict().items()):
+        assert torch.equal(v, v2), k
+    # the trained model drives a step
+    st = model.new_state()
+    model.set_instruction(st, tok.encode("Turn left at the next intersection."))
+    from vldrive.synthetic import synthetic_sensors
+    with torch.no_grad():
+        r = model.step([st], model.encode(synthetic_sensors(model.cfg.encoder, 1)))[0]
+    assert r.waypoints.shape == (5, 2) and torch.isfinite(r.waypoints).all()
+    # resume continues from the same step with the same losses
+    a = tmp_path / "lm_a"
+    train(_tc(root, a, "tiny-lm", init=enc["out"]), progress=False, stop_at=10)
+    train(_tc(root, a, "tiny-lm", init=enc["out"]), progress=False)
+    h_a = json.loads((a / "history.json").read_text())["train"]
+    assert [r["step"] for r in h_a] == list(range(1, 21))
+    np.testing.assert_allclose([r["loss"] for r in h_a], [r["loss"] for r in hist["train"]],
+                               rtol=1e-3, atol=1e-5)
+
+
+def test_bad_config_names_the_field(root, tmp_path):
+    with pytest.raises(ValueError, match="^stage: must be"):
+        TrainConfig(data=str(root), stage="both").validate()
+    with pytest.raises(ValueError, match="^steps: must be >= 1"):
+        TrainConfig(data=str(root), steps=0).validate()
+    with pytest.raises(ValueError, match="^data: a dataset directory is required"):
+        TrainConfig().validate()

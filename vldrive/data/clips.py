@@ -1,0 +1,85 @@
+"""Training clips over a frame store: the LMDrive sampling, with random end frames.
+
+An LMDrive navigation entry is one instruction from ``start_frame`` to ``end_frame`` (the frame
+at which it is complete). LMDrive trains on the clip ending at ``end_frame``; a model that
+drives must also predict *during* the instruction, so a clip here ends at a random frame ``l``
+of the entry (at ``end_frame`` with probability ``p_end``, where the end label is 1), and
+covers the sensor frames ``max(start, l − max_frames + 1) … l`` (the memory-bank rate) of which
+every ``stride``-th counted back from ``l`` enters the LM — as at serving, where the LM sees a
+frame every 0.2 s and the newest frame is always predicted. A clip never crosses the start of its
+instruction: the server clears the LM's frames when the instruction changes.
+Clips of one batch are left-padded to a common length (``frame_valid`` False).
+"""
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+
+import numpy as np
+
+from . import lmdrive as L
+from .frames import FrameStore
+
+__all__ = ["ClipSpec", "ClipSampler", "load_entries"]
+
+
+@dataclass
+class ClipSpec:
+    route_no: int
+    frames: np.ndarray          # (T,) sensor frames, consecutive
+    instruction: str
+    notices: list[tuple[int, str]]     # (clip frame index, text)
+    end_label: bool             # the clip ends where the instruction is complete
+
+
+def load_entries(root: str, store: FrameStore, skip_bad_cases: bool = True) -> list[dict]:
+    out = []
+    for e in L.read_navigation(os.path.join(root, "navigation_instruction_list.txt")):
+        if skip_bad_cases and bool(e.get("bad_case", False)):
+            continue
+        route = L._norm(e["route_path"])
+        if route not in store.route_no:
+            raise ValueError(f"navigation entry {e['_line']}: route {route!r} is not in the store")
+        e = dict(e, route_no=store.route_no[route])
+        out.append(e)
+    return out
+
+
+class ClipSampler:
+    def __init__(self, entries: list[dict], notices: dict[str, list[tuple[int, str]]],
+                 max_frames: int = 80, stride: int = 2, p_end: float = 0.25):
+        if not entries:
+            raise ValueError("no navigation entries to sample clips from")
+        self.entries = entries
+        self.notices = notices
+        self.max_frames, self.stride, self.p_end = int(max_frames), int(stride), float(p_end)
+        n = np.array([e["end_frame"] - e["start_frame"] + 1 for e in entries], np.float64)
+        # longer instructions give more distinct clips, but a short turn instruction matters as
+        # much as a long "follow the road": weight by length, capped at one full clip
+        w = np.minimum(n, self.max_frames)
+        self.p = w / w.sum()
+
+    def clip(self, entry: dict, last: int, end_label: bool) -> ClipSpec:
+        first = max(int(entry["start_frame"]), last - self.max_frames + 1)
+        frames = np.arange(first, last + 1)
+        route = L._norm(entry["route_path"])
+        notices = [(int(np.searchsorted(frames, fid)), text)
+                   for fid, text in self.notices.get(route, []) if first <= fid <= last]
+        return ClipSpec(entry["route_no"], frames, str(entry["instruction"]), notices, end_label)
+
+    def sample(self, rng: np.random.Generator) -> ClipSpec:
+        e = self.entries[int(rng.choice(len(self.entries), p=self.p))]
+        s, t = int(e["start_frame"]), int(e["end_frame"])
+        if rng.uniform() < self.p_end:
+            return self.clip(e, t, True)
+        last = int(rng.integers(s, t + 1))
+        return self.clip(e, last, last == t)
+
+    def fixed(self, n: int, seed: int = 0) -> list[ClipSpec]:
+        """A deterministic set of clips (validation)."""
+        rng = np.random.default_rng(seed)
+        return [self.sample(rng) for _ in range(n)]
+
+    def lm_mask(self, T: int) -> np.ndarray:
+        """(T,) bool: the frames that enter the LM, counted back from the last one."""
+        return ((T - 1 - np.arange(T)) % self.stride) == 0

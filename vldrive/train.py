@@ -1,0 +1,486 @@
+"""`vldrive train`: train VLDrive on LMDrive-layout data (ours from `vldrive collect`, or LMDrive's).
+
+Two stages, as the paper's model is built (LMDrive's encoder pre-trained, then frozen):
+
+* ``--stage encoder`` — per-frame encoder pre-training: encoder + a command-conditioned
+  waypoint head (``vldrive.pretrain_head``), L1 to the waypoint targets, on random frames.
+* ``--stage lm`` — the VLDrive objective on clips (``vldrive.data.clips``):
+  L1(waypoints) + 0.2·CE(end) + λ1·L_prun + λ2·L_rec (``vldrive.losses``), training CCDP, MEFA,
+  the LM and the heads. The encoder is frozen by default and read from the on-disk feature
+  cache (``vldrive.data.features``); ``--train-encoder`` trains it too, end to end (each clip
+  frame re-encoded every step: much slower).
+
+Both: AdamW, linear warm-up then cosine decay to ``min_lr_ratio``, gradient-norm clipping,
+optional bf16 autocast, a seed for everything, a validation split by route with open-loop
+metrics (waypoint L1 in metres; end-flag accuracy and the kept-token ratio vs R for ``lm``),
+a progress bar, ``loss.png`` and ``history.json``, a checkpoint every ``--ckpt-every`` steps in
+``OUT/ckpt`` (model + optimizer + sampler RNG, all safetensors/JSON) and ``--resume`` from it,
+and the serving checkpoint ``OUT/model`` at the end (``--export DIR`` copies it there too).
+The frame store (every frame decoded once) is built next to the data on first use.
+
+Threads: training owns the machine: ``--threads`` defaults to every core.
+"""
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import math
+import os
+import shutil
+import sys
+import time
+from dataclasses import dataclass, field
+
+__all__ = ["TrainConfig", "TRAIN_PRESETS", "train", "add_arguments", "run"]
+
+
+@dataclass
+class TrainConfig:
+    data: str = ""                     # dataset root (LMDrive layout)
+    out: str = "runs/train"
+    stage: str = "lm"                  # "encoder" | "lm"
+    preset: str = "vldrive-mini"       # model config when not starting from --init
+    init: str | None = None            # checkpoint directory to start from
+    train_encoder: bool = False        # stage lm: train the encoder too (no feature cache)
+    steps: int = 1000
+    batch: int = 8
+    lr: float = 1e-3
+    min_lr_ratio: float = 0.05
+    warmup: int = 50
+    weight_decay: float = 0.01
+    grad_clip: float = 1.0
+    bf16: bool = True                  # autocast matmuls/convs to bf16 (4–6× faster here)
+    seed: int = 0
+    val_fraction: float = 0.1          # routes held out for validation (by name hash)
+    val_every: int = 200
+    val_items: int = 256               # frames (encoder) or clips (lm) in the validation set
+    ckpt_every: int = 500
+    clip_frames: int = 80              # sensor frames per clip (40 LM frames at stride 2)
+    p_end: float = 0.25
+    workers: int = 2                   # frame-store decoding processes
+    threads: int = 0                   # torch threads (0: every core)
+
+    def validate(self) -> "TrainConfig":
+        if not self.data:
+            raise ValueError("data: a dataset directory is required")
+        if self.stage not in ("encoder", "lm"):
+            raise ValueError(f"stage: must be 'encoder' or 'lm', got {self.stage!r}")
+        for name in ("steps", "batch", "val_every", "ckpt_every", "val_items", "clip_frames",
+                     "workers"):
+            if int(getattr(self, name)) < 1:
+                raise ValueError(f"{name}: must be >= 1, got {getattr(self, name)}")
+        if not 0.0 <= self.val_fraction < 1.0:
+            raise ValueError(f"val_fraction: must be in [0, 1), got {self.val_fraction}")
+        if self.lr <= 0:
+            raise ValueError(f"lr: must be > 0, got {self.lr}")
+        return self
+
+
+# Named recipes; `make model` runs "mini-encoder" then "mini-lm" (see Makefile).
+TRAIN_PRESETS: dict[str, dict] = {
+    "mini-encoder": dict(stage="encoder", preset="vldrive-mini", steps=900, batch=32, lr=2e-3,
+                         warmup=50, val_every=150, ckpt_every=300, val_items=512),
+    "mini-lm": dict(stage="lm", steps=1500, batch=8, lr=1e-3, warmup=75, val_every=250,
+                    ckpt_every=500, val_items=96),
+    # for tests and smoke runs
+    # (one thread: tiny ops on two threads stall when another process is busy)
+    "tiny-encoder": dict(stage="encoder", preset="vldrive-tiny", steps=20, batch=4, lr=3e-3,
+                         warmup=2, val_every=10, ckpt_every=10, val_items=8, workers=1,
+                         threads=1),
+    "tiny-lm": dict(stage="lm", preset="vldrive-tiny", steps=20, batch=2, lr=3e-3, warmup=2,
+                    val_every=10, ckpt_every=10, val_items=4, clip_frames=16, workers=1,
+                    threads=1),
+}
+
+
+def _is_val(route: str, fraction: float) -> bool:
+    h = int(hashlib.sha1(route.encode()).hexdigest()[:8], 16)
+    return (h % 10000) < fraction * 10000
+
+
+def _lr_at(step: int, c: TrainConfig) -> float:
+    if step < c.warmup:
+        return c.lr * (step + 1) / c.warmup
+    t = (step - c.warmup) / max(1, c.steps - c.warmup)
+    return c.lr * (c.min_lr_ratio + (1 - c.min_lr_ratio) * 0.5 * (1 + math.cos(math.pi * t)))
+
+
+# --- optimizer / RNG state without pickle ----------------------------------------------------
+
+def _save_trainer(path: str, model, head, opt, step: int, rng, history: dict, c: TrainConfig):
+    import torch
+    from safetensors.torch import save_file
+    names = {id(p): n for n, p in _named_params(model, head)}
+    tensors = {}
+    for group in opt.param_groups:
+        for p in group["params"]:
+            st = opt.state.get(p)
+            if not st:
+                continue
+            n = names[id(p)]
+            tensors[f"exp_avg/{n}"] = st["exp_avg"].contiguous()
+            tensors[f"exp_avg_sq/{n}"] = st["exp_avg_sq"].contiguous()
+            tensors[f"step/{n}"] = torch.as_tensor(st["step"], dtype=torch.float32).reshape(1)
+    if head is not None:
+        for k, v in head.state_dict().items():
+            tensors[f"head/{k}"] = v.contiguous()
+    tensors["torch_rng"] = torch.get_rng_state()
+    save_file(tensors, os.path.join(path, "trainer.safetensors"))
+    with open(os.path.join(path, "trainer.json"), "w") as f:
+        json.dump({"step": step, "config": dataclasses.asdict(c),
+                   "numpy_rng": rng.bit_generator.state, "history": history}, f)
+
+
+def _load_trainer(path: str, model, head, opt, rng) -> tuple[int, dict]:
+    import torch
+    from safetensors.torch import load_file
+    t = load_file(os.path.join(path, "trainer.safetensors"))
+    with open(os.path.join(path, "trainer.json")) as f:
+        meta = json.load(f)
+    params = dict(_named_params(model, head))
+    for group in opt.param_groups:
+        for p in group["params"]:
+            n = next(k for k, v in params.items() if v is p)
+            if f"exp_avg/{n}" in t:
+                opt.state[p] = {"step": t[f"step/{n}"].reshape(()).clone(),
+                                "exp_avg": t[f"exp_avg/{n}"].clone(),
+                                "exp_avg_sq": t[f"exp_avg_sq/{n}"].clone()}
+    if head is not None:
+        head.load_state_dict({k[5:]: v for k, v in t.items() if k.startswith("head/")})
+    torch.set_rng_state(t["torch_rng"])
+    rng.bit_generator.state = meta["numpy_rng"]
+    return int(meta["step"]), meta["history"]
+
+
+def _named_params(model, head):
+    out = [(f"model.{n}", p) for n, p in model.named_parameters()]
+    if head is not None:
+        out += [(f"head.{n}", p) for n, p in head.named_parameters()]
+    return out
+
+
+# --- batches ---------------------------------------------------------------------------------
+
+def _clip_batch(specs, store, feats_of, sampler, tok, K: int):
+    """ClipSpecs → model inputs, left-padded to the longest clip."""
+    import numpy as np
+    import torch
+    T = max(len(s.frames) for s in specs)
+    B = len(specs)
+    feats, wps, wvalid, fvalid, lm, end, texts = [], [], [], [], [], [], []
+    for s in specs:
+        pad = T - len(s.frames)
+        f = feats_of(s)                                                  # (t, N, C)
+        feats.append(torch.cat([f.new_zeros((pad,) + f.shape[1:]), f]))
+        r = store.routes[s.route_no]
+        w, v = np.asarray(r.waypoints[s.frames]), np.asarray(r.waypoint_valid[s.frames])
+        wps.append(np.concatenate([np.zeros((pad, K, 2), np.float32), w]))
+        wvalid.append(np.concatenate([np.zeros(pad, bool), v.all(axis=1)]))
+        fvalid.append(np.arange(T) >= pad)
+        lm.append(np.concatenate([np.zeros(pad, bool), sampler.lm_mask(len(s.frames))]))
+        e = np.zeros(T, np.int64)
+        e[-1] = int(s.end_label)
+        end.append(e)
+        segs = [(pad, tok.encode(s.instruction))]
+        segs += [(pad + i, tok.encode(text)) for i, text in s.notices]
+        texts.append(segs)
+    return {"feats": torch.stack(feats), "waypoints": torch.from_numpy(np.stack(wps)),
+            "target_valid": torch.from_numpy(np.stack(wvalid)),
+            "frame_valid": torch.from_numpy(np.stack(fvalid)),
+            "lm_frames": torch.from_numpy(np.stack(lm)),
+            "end_labels": torch.from_numpy(np.stack(end)), "texts": texts, "B": B}
+
+
+# --- the loop --------------------------------------------------------------------------------
+
+def train(c: TrainConfig, progress: bool = True, stop_at: int | None = None) -> dict:
+    """Run (or resume) training as configured. ``stop_at``: return after that step as if
+    interrupted (the checkpoint at ``ckpt`` is written), for resuming later."""
+    import numpy as np
+    import torch
+
+    from .checkpoint import load_checkpoint, save_checkpoint
+    from .config import VLDriveConfig
+    from .data import lmdrive as L
+    from .data.clips import ClipSampler, load_entries
+    from .data.frames import build_frame_store, to_encoder_inputs
+    from .losses import vldrive_loss
+    from .model import VLDrive
+    from .pretrain_head import CommandWaypointHead
+    from .tokenizer import default_tokenizer
+
+    c.validate()
+    torch.set_num_threads(c.threads or os.cpu_count() or 1)
+    torch.manual_seed(c.seed)
+    rng = np.random.default_rng(c.seed)
+    os.makedirs(c.out, exist_ok=True)
+    ckpt_dir = os.path.join(c.out, "ckpt")
+    resume = os.path.isfile(os.path.join(ckpt_dir, "trainer.json"))
+
+    # model
+    start_from = ckpt_dir if resume else c.init
+    if start_from:
+        with open(os.path.join(start_from, "config.json")) as f:
+            has_rec = bool(json.load(f).get("has_training_branch"))
+        model, tok = load_checkpoint(start_from, with_reconstruction=(c.stage == "lm" and has_rec))
+    else:
+        model = VLDrive(VLDriveConfig.from_name(c.preset), with_reconstruction=(c.stage == "lm"))
+        tok = default_tokenizer()
+    if c.stage == "lm" and model.reconstructor is None:
+        from .pruning import TokenReconstructor
+        e = model.cfg.encoder
+        model.reconstructor = TokenReconstructor(e.n_tokens, e.d_model, model.cfg.lm.hidden,
+                                                 model.cfg.pruning)
+    cfg = model.cfg
+    model.train()
+    head = CommandWaypointHead(cfg) if c.stage == "encoder" else None
+
+    # data
+    from service.codec import SensorCodec
+    lut = SensorCodec(cfg).lut
+    store = build_frame_store(c.data, cfg, workers=c.workers, progress=progress)
+    train_routes = [i for i, r in enumerate(store.routes) if not _is_val(r.name, c.val_fraction)]
+    val_routes = [i for i, r in enumerate(store.routes) if _is_val(r.name, c.val_fraction)]
+    if not train_routes:
+        raise ValueError("data: every route fell into the validation split")
+    amp = dict(device_type="cpu", dtype=torch.bfloat16, enabled=c.bf16)
+
+    if c.stage == "encoder":
+        params = list(model.encoder.parameters()) + list(head.parameters())
+        for n, p in model.named_parameters():
+            p.requires_grad_(n.startswith("encoder."))
+        tr = [(i, f) for i in train_routes for f in range(store.routes[i].n)
+              if store.routes[i].waypoint_valid[f].all()]
+        va = [(i, f) for i in val_routes for f in range(store.routes[i].n)
+              if store.routes[i].waypoint_valid[f].all()]
+        vrng = np.random.default_rng(12345)
+        va = [va[j] for j in vrng.permutation(len(va))[:c.val_items]] if va else []
+
+        def frame_loss(items):
+            b = store.batch(items)
+            x = to_encoder_inputs(b, lut)
+            with torch.autocast(**amp):
+                pred = head(model.encoder(x), torch.from_numpy(b["instruction_id"]))
+            tgt = torch.from_numpy(b["waypoints"])
+            return (pred.float() - tgt).abs().mean(), {}
+
+        def train_loss():
+            items = [tr[j] for j in rng.integers(0, len(tr), c.batch)]
+            return frame_loss(items)
+
+        @torch.no_grad()
+        def validate():
+            model.eval(), head.eval()
+            tot, n = 0.0, 0
+            for s in range(0, len(va), 64):
+                l, _ = frame_loss(va[s:s + 64])
+                tot += float(l) * len(va[s:s + 64])
+                n += len(va[s:s + 64])
+            model.train(), head.train()
+            return {"waypoint_l1": tot / max(n, 1)}
+    else:
+        entries = load_entries(c.data, store)
+        notices = L.read_notices(os.path.join(c.data, "notice_instruction_list.json"))
+        tr_e = [e for e in entries if e["route_no"] in set(train_routes)]
+        va_e = [e for e in entries if e["route_no"] in set(val_routes)]
+        sampler = ClipSampler(tr_e, notices, c.clip_frames, cfg.lm_frame_stride, c.p_end)
+        vsampler = ClipSampler(va_e, notices, c.clip_frames, cfg.lm_frame_stride, c.p_end) \
+            if va_e else None
+        K = cfg.heads.num_waypoints
+        if c.train_encoder:
+            for p in model.encoder.parameters():
+                p.requires_grad_(True)
+
+            def feats_of(s):
+                x = to_encoder_inputs(store.batch([(s.route_no, int(f)) for f in s.frames]),
+                                      lut)
+                with torch.autocast(**amp):
+                    return model.encoder(x)
+        else:
+            from .data.features import build_feature_cache
+            for p in model.encoder.parameters():
+                p.requires_grad_(False)
+            cache = build_feature_cache(store, model.encoder, lut,
+                                        dtype=torch.bfloat16 if c.bf16 else torch.float32,
+                                        progress=progress)
+
+            def feats_of(s):
+                return cache.clip(s.route_no, s.frames)
+        params = [p for p in model.parameters() if p.requires_grad]
+
+        def clip_loss(specs, sample=None):
+            b = _clip_batch(specs, store, feats_of, sampler, tok, K)
+            with torch.autocast(**amp):
+                out = model.forward_clip(b["feats"], b["texts"], lm_frames=b["lm_frames"],
+                                         frame_valid=b["frame_valid"], sample=sample)
+            terms = vldrive_loss(out, b["waypoints"], b["end_labels"], cfg,
+                                 frame_valid=b["frame_valid"] & b["target_valid"])
+            return terms, out, b
+
+        def train_loss():
+            terms, _, _ = clip_loss([sampler.sample(rng) for _ in range(c.batch)])
+            return terms.total, terms.as_floats()
+
+        val_clips = vsampler.fixed(c.val_items, seed=12345) if vsampler else []
+
+        @torch.no_grad()
+        def validate():
+            model.eval()
+            l1s, acc, keep, n_end = [], [], [], 0
+            for s in range(0, len(val_clips), 8):
+                terms, out, b = clip_loss(val_clips[s:s + 8], sample=False)
+                sup = (out.lm_frames & b["frame_valid"] & b["target_valid"])
+                err = (out.waypoints.float() - b["waypoints"]).abs().mean((-1, -2))
+                l1s.append(float((err * sup).sum() / sup.sum().clamp(min=1)))
+                last = out.end_logits[:, -1].float().argmax(-1)
+                acc += (last == b["end_labels"][:, -1]).tolist()
+                n_end += int(b["end_labels"][:, -1].sum())
+                fv = b["frame_valid"]
+                keep.append(float((out.keep.float().mean(-1) * fv).sum() / fv.sum()))
+            model.train()
+            return {"waypoint_l1": float(np.mean(l1s)) if l1s else float("nan"),
+                    "end_acc": float(np.mean(acc)) if acc else float("nan"),
+                    "end_positives": n_end,
+                    "kept_ratio": float(np.mean(keep)) if keep else float("nan"),
+                    "keep_target": cfg.pruning.keep_ratio}
+
+    opt = torch.optim.AdamW(params, lr=c.lr, weight_decay=c.weight_decay, betas=(0.9, 0.95))
+    step, history = 0, {"train": [], "val": []}
+    if resume:
+        step, history = _load_trainer(ckpt_dir, model, head, opt, rng)
+        print(f"[train] resumed from {ckpt_dir} at step {step}", file=sys.stderr)
+
+    def checkpoint(path, final=False):
+        tmp = path + ".tmp"
+        if os.path.isdir(tmp):
+            shutil.rmtree(tmp)
+        meta = {"train": dataclasses.asdict(c), "step": step,
+                "val": history["val"][-1] if history["val"] else None}
+        save_checkpoint(model, tmp, tok, include_training=not final, metadata=meta)
+        if not final:
+            _save_trainer(tmp, model, head, opt, step, rng, history, c)
+        if os.path.isdir(path):
+            shutil.rmtree(path)
+        os.replace(tmp, path)
+
+    bar = None
+    if progress:
+        try:
+            from tqdm import tqdm
+            bar = tqdm(total=c.steps, initial=step, desc=f"train {c.stage}", unit="step")
+        except ImportError:
+            pass
+    t0 = time.perf_counter()
+    while step < c.steps:
+        lr = _lr_at(step, c)
+        for g in opt.param_groups:
+            g["lr"] = lr
+        loss, parts = train_loss()
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        gnorm = float(torch.nn.utils.clip_grad_norm_(params, c.grad_clip))
+        opt.step()
+        step += 1
+        rec = {"step": step, "loss": float(loss.detach()), "lr": lr, "grad_norm": gnorm, **parts}
+        history["train"].append(rec)
+        if bar is not None:
+            bar.update(1)
+            bar.set_postfix(loss=f"{rec['loss']:.3f}")
+        if step % c.val_every == 0 or step == c.steps:
+            v = {"step": step, **validate()}
+            history["val"].append(v)
+            print(f"[train] step {step} val " + " ".join(
+                f"{k}={x:.4f}" if isinstance(x, float) else f"{k}={x}" for k, x in v.items()
+                if k != "step"), file=sys.stderr, flush=True)
+        if step % c.ckpt_every == 0 or step == c.steps or step == stop_at:
+            checkpoint(ckpt_dir)
+        if step == stop_at:
+            return {"out": ckpt_dir, "step": step, "interrupted": True}
+    if bar is not None:
+        bar.close()
+    final = os.path.join(c.out, "model")
+    checkpoint(final, final=True)
+    with open(os.path.join(c.out, "history.json"), "w") as f:
+        json.dump(history, f)
+    _plot(history, os.path.join(c.out, "loss.png"), c.stage)
+    return {"out": final, "step": step, "wall_s": round(time.perf_counter() - t0, 1),
+            "val": history["val"][-1] if history["val"] else None,
+            "train_loss_first": history["train"][0]["loss"] if history["train"] else None,
+            "train_loss_last": history["train"][-1]["loss"] if history["train"] else None}
+
+
+def _plot(history: dict, path: str, stage: str) -> None:
+    try:
+        import matplotlib
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+        import numpy as np
+    except ImportError:          # the [sim] extra brings matplotlib; training works without
+        return
+    tr = history["train"]
+    if not tr:
+        return
+    s = np.array([r["step"] for r in tr])
+    y = np.array([r["loss"] for r in tr])
+    k = max(1, len(y) // 50)
+    smooth = np.convolve(y, np.ones(k) / k, mode="valid")
+    fig, ax = plt.subplots(figsize=(7, 4))
+    ax.plot(s, y, alpha=0.25, label="train loss")
+    ax.plot(s[k - 1:], smooth, label=f"train loss ({k}-step mean)")
+    if history["val"]:
+        ax.plot([v["step"] for v in history["val"]], [v["waypoint_l1"] for v in history["val"]],
+                "o-", label="val waypoint L1 (m)")
+    ax.set_xlabel("step")
+    ax.set_yscale("log")
+    ax.set_title(f"vldrive train --stage {stage}")
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+# --- CLI -------------------------------------------------------------------------------------
+
+def add_arguments(p) -> None:
+    p.add_argument("--data", required=True, help="dataset root (LMDrive layout)")
+    p.add_argument("--out", default=None, help="run directory (default runs/train-<stage>)")
+    p.add_argument("--recipe", choices=sorted(TRAIN_PRESETS),
+                   help="a named set of the options below (flags given explicitly win)")
+    for f in dataclasses.fields(TrainConfig):
+        if f.name in ("data", "out"):
+            continue
+        flag = "--" + f.name.replace("_", "-")
+        if f.type in ("bool", bool):
+            p.add_argument(flag, action=__import__("argparse").BooleanOptionalAction,
+                           default=None)
+        else:
+            typ = {"int": int, "float": float}.get(str(f.type), str)
+            p.add_argument(flag, type=typ, default=None)
+    p.add_argument("--export", help="also copy the final serving checkpoint here")
+    p.add_argument("--no-progress", action="store_true")
+
+
+def config_from_args(args) -> TrainConfig:
+    kw = dict(TRAIN_PRESETS[args.recipe]) if args.recipe else {}
+    for f in dataclasses.fields(TrainConfig):
+        v = getattr(args, f.name, None)
+        if v is not None:
+            kw[f.name] = v
+    kw["data"] = args.data
+    kw.setdefault("out", args.out or f"runs/train-{kw.get('stage', 'lm')}")
+    if args.out:
+        kw["out"] = args.out
+    return TrainConfig(**kw).validate()
+
+
+def run(args) -> int:
+    c = config_from_args(args)
+    res = train(c, progress=not args.no_progress)
+    if args.export:
+        if os.path.isdir(args.export):
+            shutil.rmtree(args.export)
+        shutil.copytree(res["out"], args.export)
+        res["exported"] = args.export
+    print(json.dumps(res, indent=1))
+    return 0
