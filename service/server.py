@@ -6,6 +6,7 @@ process exits 0. A second signal exits at once.
 """
 from __future__ import annotations
 
+import dataclasses
 import logging
 import threading
 
@@ -51,6 +52,8 @@ def load_model(s: ServerSettings):
 
 
 def build_engine(s: ServerSettings) -> Engine:
+    # publish the checkpoint actually loaded (GET /v1/model), not the flag
+    s = dataclasses.replace(s, checkpoint=resolve_checkpoint(s))
     model, tok = load_model(s)
     return Engine(model, tok, s, Metrics())
 

@@ -342,12 +342,15 @@ def _mini() -> VLDriveConfig:
     # The shipped default (trained by `make model`): vldrive-small's sensors and encoder layout
     # with a 5×5 pooled BEV (31 tokens per frame, ~10 kept) and a 256-wide LM, so that a
     # 40-frame training clip is ~450 LM tokens and the whole model is < 25 MB in fp32.
+    # Encoder dropout off: with attention dropout the attention cannot take the fused SDPA
+    # kernel, and the training step was 1.75× slower (1.74 → 0.99 s per 32 frames).
     return VLDriveConfig(
         name="vldrive-mini",
         encoder=EncoderConfig(front_size=128, side_size=64, stem_width=16, layers=(1, 1, 1, 1),
                               base_width=16, d_model=128, n_heads=4, ffn_dim=256, enc_layers=1,
-                              dec_layers=2, pixels_per_meter=2.0, pillar_channels=16,
-                              lidar_channels=(16, 32, 32), bev_crop=5, bev_pool=5),
+                              dec_layers=2, dropout=0.0, pixels_per_meter=2.0,
+                              pillar_channels=16, lidar_channels=(16, 32, 32), bev_crop=5,
+                              bev_pool=5),
         pruning=PruningConfig(keep_ratio=0.3, min_keep=6, rec_layers=2, rec_heads=4,
                               rec_ffn_dim=256),
         mefa=MEFAConfig(memory_frames=10, te_hidden=128, qformer_hidden=192, qformer_layers=2,
@@ -356,7 +359,8 @@ def _mini() -> VLDriveConfig:
                     ffn_dim=688, max_text_tokens=256),
         sensors=SensorConfig(front_width=400, front_height=300, front_resize=146, side_width=200,
                              side_height=150, side_resize=73),
-        frame_window=40, lm_frame_stride=2,
+        # 20 LM frames (4 s) of context: what the default model is trained on (make model)
+        frame_window=20, lm_frame_stride=2,
     )
 
 

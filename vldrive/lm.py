@@ -159,9 +159,19 @@ class LiteLM(nn.Module):
 
     # ------------------------------------------------------------------ full (reference) path
     def forward_full(self, x: torch.Tensor, layout: TokenLayout, window: int | None = None,
-                     attention: str | None = None) -> torch.Tensor:
-        """x (B, L, H) embedded tokens → final-normed hidden states (B, L, H)."""
+                     attention: str | None = None, fused: bool = False) -> torch.Tensor:
+        """x (B, L, H) embedded tokens → final-normed hidden states (B, L, H).
+
+        fused=False: the reference — both score matrices explicitly, picked per pair.
+        fused=True (training): one fused SDPA per layer. The DDIA score of a pair is
+        vis_i·txt_j·(q·k) + vis_j·(Rq·Rk) + txt_i·txt_j·(Rq·Rk) (plain only from a visual
+        query to a text key; text never attends to vision), i.e. the dot product of
+        Q' = [vis·q | Rq | txt·Rq] and K' = [txt·k | vis·Rk | txt·Rk]
+        (3d wide; V zero-padded to 3d so the CPU flash kernel applies); equal to the
+        reference up to float rounding, without the L×L float tensors in the autograd graph."""
         mode = attention or self.cfg.attention
+        if fused:
+            return self._forward_fused(x, layout, window, mode)
         allowed, plain = layout.causal_masks() if mode == "causal" else layout.ddia_masks(window)
         allowed, plain = allowed[:, None], plain[:, None]            # (B, 1, L, L)
         cos, sin = rope_cos_sin(layout.pos, self.cfg.head_dim, self.cfg.rope_theta, x.dtype)
@@ -183,6 +193,36 @@ class LiteLM(nn.Module):
             att = torch.softmax(scores, dim=-1).to(v.dtype)
             o = (att @ v).transpose(1, 2).reshape(B, L, -1)          # (B, L, nh·d)
             x = x + blk.self_attn.o_proj(o)
+            x = x + blk.mlp(blk.post_attention_layernorm(x))
+        return self.norm(x)
+
+    def _forward_fused(self, x: torch.Tensor, layout: TokenLayout, window: int | None,
+                       mode: str) -> torch.Tensor:
+        allowed, _ = layout.causal_masks() if mode == "causal" else layout.ddia_masks(window)
+        allowed = allowed[:, None]                                    # (B, 1, L, L)
+        cos, sin = rope_cos_sin(layout.pos, self.cfg.head_dim, self.cfg.rope_theta, x.dtype)
+        cos, sin = cos[:, None], sin[:, None]                         # (B, 1, L, d)
+        d = self.cfg.head_dim
+        rep = self.cfg.n_heads // self.cfg.n_kv_heads
+        B, L, _ = x.shape
+        txt = layout.is_text[:, None, :, None].to(x.dtype)            # (B, 1, L, 1)
+        vis = 1.0 - txt
+        for blk in self.layers:
+            q, k, v = blk.self_attn.qkv(blk.input_layernorm(x))     # (B, nh|nkv, L, d)
+            k, v = k.repeat_interleave(rep, dim=1), v.repeat_interleave(rep, dim=1)
+            rq, rk = apply_rope(q, cos, sin), apply_rope(k, cos, sin)
+            if mode == "causal":
+                qq, kk = rq, rk
+            else:
+                # per query i: vis_i + txt_i = 1; per key j likewise (see the docstring)
+                qq = torch.cat([q * vis.to(q.dtype), rq, rq * txt.to(q.dtype)], -1)
+                kk = torch.cat([k * txt.to(k.dtype), rk * vis.to(k.dtype), rk * txt.to(k.dtype)],
+                               -1)                                    # (B, nh, L, 3d)
+            w = qq.shape[-1]
+            vv = F.pad(v, (0, w - d)) if w != d else v
+            o = F.scaled_dot_product_attention(qq, kk, vv, attn_mask=allowed,
+                                               scale=1.0 / math.sqrt(d))[..., :d]
+            x = x + blk.self_attn.o_proj(o.transpose(1, 2).reshape(B, L, -1))
             x = x + blk.mlp(blk.post_attention_layernorm(x))
         return self.norm(x)
 

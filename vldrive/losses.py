@@ -3,7 +3,8 @@
 L_prun = (R − mean_j M_j)², averaged over frames (eq. loss_prun).
 L_rec  = Σ_j (1 − M_j)·‖F_j − F̂_j‖² / (N·C), averaged over frames: the paper's sum over pruned
 tokens, normalised by the token and channel counts so its scale does not depend on N or C.
-Only LM frames carry waypoint/end targets; every frame carries the connector losses.
+Only LM frames carry waypoint/end targets; every frame carries the connector losses (every
+connected frame, when the connector ran on the LM frames only: ``ClipOutput.connected``).
 """
 from __future__ import annotations
 
@@ -45,6 +46,8 @@ def vldrive_loss(out: ClipOutput, waypoints: torch.Tensor, end_labels: torch.Ten
                          reduction="none").reshape(B, T)
     end_loss = (ce * sup).sum() / nsup
 
+    if out.connected is not None:      # connector terms only where the connector ran
+        frame_valid = frame_valid & out.connected
     nval = frame_valid.sum().clamp(min=1)
     keep = out.keep.float()                                             # (B, T, N)
     prun = ((cfg.pruning.keep_ratio - keep.mean(-1)) ** 2 * frame_valid).sum() / nval

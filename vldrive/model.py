@@ -47,6 +47,8 @@ class ClipOutput:
     log_probs: torch.Tensor      # (B, T, N, 2) scorer output
     feats: torch.Tensor          # (B, T, N, C) encoder features (reconstruction target)
     reconstruction: torch.Tensor | None   # (B, T, N, C) when the reconstruction branch ran
+    connected: torch.Tensor | None = None  # (B, T) frames that went through the connector
+                                           # (keep / reconstruction meaningful); None = all
 
 
 class VLDrive(nn.Module):
@@ -193,7 +195,8 @@ class VLDrive(nn.Module):
     def forward_clip(self, feats: torch.Tensor, texts: list[list[tuple[int, list[int]]]],
                      lm_frames: torch.Tensor | None = None, sample: bool | None = None,
                      window: int | None = None,
-                     frame_valid: torch.Tensor | None = None) -> ClipOutput:
+                     frame_valid: torch.Tensor | None = None, lm_only: bool = False,
+                     fused: bool = False) -> ClipOutput:
         """feats (B, T, N, C) encoder features of consecutive frames (the memory-bank rate).
 
         texts[b]: text segments (arrival frame, token ids) in arrival order; the instruction
@@ -201,6 +204,10 @@ class VLDrive(nn.Module):
         sample: Gumbel sampling for the keep mask (default: self.training).
         frame_valid (B, T) bool: clips of different lengths left-padded to T; padding enters
         neither the memory bank nor the LM (it should also be False in lm_frames).
+        lm_only: run the connector (CCDP, MEFA, reconstruction) on the LM frames only — the
+        others feed the memory bank alone, so their tokens are never used (training: half the
+        connector cost at stride 2, none on padding); ``connected`` says which ran.
+        fused: the LM's fused DDIA attention (``LiteLM.forward_full``).
         """
         B, T, N, C = feats.shape
         sample = self.training if sample is None else sample
@@ -212,19 +219,33 @@ class VLDrive(nn.Module):
             lm_frames = lm_frames & frame_valid
         mem_avg = clip_memory_average(feats, self.cfg.mefa.memory_frames, frame_valid)
         flat = feats.reshape(B * T, N, C)
-        fv, idx, valid, counts, mask, log_probs = self.connect(
-            flat, mem_avg.reshape(B * T, N, C), sample)
+        mem_flat = mem_avg.reshape(B * T, N, C)
+        sel = lm_frames.reshape(-1) if lm_only else None              # (B·T,) connected frames
+        if sel is not None:
+            flat, mem_flat = flat[sel], mem_flat[sel]
+        fv, idx, valid, counts, mask, log_probs = self.connect(flat, mem_flat, sample)
+        rec = None
+        if self.reconstructor is not None and self.training:
+            rec = self.reconstructor(fv, idx, valid, mask)              # (n, N, C)
+        if sel is not None:        # scatter back to (B·T, …); unconnected frames stay zero
+            n_all = B * T
+            fv = fv.new_zeros((n_all,) + fv.shape[1:]).index_put((sel,), fv)
+            mask = mask.new_zeros((n_all, N)).index_put((sel,), mask)
+            log_probs = log_probs.new_zeros((n_all, N, 2)).index_put((sel,), log_probs)
+            if rec is not None:
+                rec = rec.new_zeros((n_all, N, C)).index_put((sel,), rec)
+            it = iter(counts)
+            counts = [next(it) if bool(m) else 0 for m in sel.tolist()]
 
         x, layout, last_pos = self._build_sequences(fv, counts, texts, lm_frames)
-        h = self.lm.forward_full(x, layout, window=window)              # (B, L, H)
+        h = self.lm.forward_full(x, layout, window=window, fused=fused)  # (B, L, H)
         gather = last_pos.clamp(min=0)                                  # (B, T)
         h_last = h.gather(1, gather[..., None].expand(-1, -1, h.shape[-1]))  # (B, T, H)
         wp, end = self.heads(h_last)
-        rec = None
-        if self.reconstructor is not None and self.training:
-            rec = self.reconstructor(fv, idx, valid, mask).reshape(B, T, N, C)
         return ClipOutput(wp, end, lm_frames, mask.reshape(B, T, N),
-                          log_probs.reshape(B, T, N, 2), feats, rec)
+                          log_probs.reshape(B, T, N, 2), feats,
+                          None if rec is None else rec.reshape(B, T, N, C),
+                          lm_frames if lm_only else None)
 
     def _build_sequences(self, fv: torch.Tensor, counts: list[int], texts, lm_frames):
         """Lay out text segments and LM frames' visual tokens per clip, in insertion order

@@ -57,7 +57,13 @@ class TrainConfig:
     val_items: int = 256               # frames (encoder) or clips (lm) in the validation set
     ckpt_every: int = 500
     clip_frames: int = 80              # sensor frames per clip (40 LM frames at stride 2)
+    frame_window: int = 0              # set the model's LM frame window (0: keep the config's);
+                                       # a model should not serve more LM frames than it saw
     p_end: float = 0.25
+    # Drop this share of the "standing still" frames (speed < 0.3 m/s and a target that stays
+    # within 1 m) from the waypoint loss: an expert waiting at a junction makes them a large
+    # mode at the stop line, and an L1 fit (a median) then learns never to start again.
+    still_drop: float = 0.0
     workers: int = 2                   # frame-store decoding processes
     threads: int = 0                   # torch threads (0: every core)
 
@@ -79,10 +85,12 @@ class TrainConfig:
 
 # Named recipes; `make model` runs "mini-encoder" then "mini-lm" (see Makefile).
 TRAIN_PRESETS: dict[str, dict] = {
-    "mini-encoder": dict(stage="encoder", preset="vldrive-mini", steps=900, batch=32, lr=2e-3,
-                         warmup=50, val_every=150, ckpt_every=300, val_items=512),
-    "mini-lm": dict(stage="lm", steps=1500, batch=8, lr=1e-3, warmup=75, val_every=250,
-                    ckpt_every=500, val_items=96),
+    "mini-encoder": dict(stage="encoder", preset="vldrive-mini", steps=700, batch=32, lr=2e-3,
+                         warmup=40, val_every=175, ckpt_every=175, val_items=384),
+    # 20 LM frames (4 s) per clip and as the served window: 40 doubled the step time
+    "mini-lm": dict(stage="lm", steps=900, batch=8, lr=1e-3, warmup=50, val_every=150,
+                    ckpt_every=150, val_items=96, clip_frames=40, frame_window=20,
+                    still_drop=0.8),
     # for tests and smoke runs
     # (one thread: tiny ops on two threads stall when another process is busy)
     "tiny-encoder": dict(stage="encoder", preset="vldrive-tiny", steps=20, batch=4, lr=3e-3,
@@ -162,7 +170,8 @@ def _named_params(model, head):
 
 # --- batches ---------------------------------------------------------------------------------
 
-def _clip_batch(specs, store, feats_of, sampler, tok, K: int):
+def _clip_batch(specs, store, feats_of, sampler, tok, K: int, still_drop: float = 0.0,
+                rng=None):
     """ClipSpecs → model inputs, left-padded to the longest clip."""
     import numpy as np
     import torch
@@ -176,7 +185,11 @@ def _clip_batch(specs, store, feats_of, sampler, tok, K: int):
         r = store.routes[s.route_no]
         w, v = np.asarray(r.waypoints[s.frames]), np.asarray(r.waypoint_valid[s.frames])
         wps.append(np.concatenate([np.zeros((pad, K, 2), np.float32), w]))
-        wvalid.append(np.concatenate([np.zeros(pad, bool), v.all(axis=1)]))
+        ok = v.all(axis=1)
+        if still_drop > 0 and rng is not None:
+            still = (np.asarray(r.speed[s.frames]) < 0.3) & (np.abs(w).max(axis=(1, 2)) < 1.0)
+            ok = ok & ~(still & (rng.uniform(size=len(ok)) < still_drop))
+        wvalid.append(np.concatenate([np.zeros(pad, bool), ok]))
         fvalid.append(np.arange(T) >= pad)
         lm.append(np.concatenate([np.zeros(pad, bool), sampler.lm_mask(len(s.frames))]))
         e = np.zeros(T, np.int64)
@@ -232,6 +245,9 @@ def train(c: TrainConfig, progress: bool = True, stop_at: int | None = None) -> 
         e = model.cfg.encoder
         model.reconstructor = TokenReconstructor(e.n_tokens, e.d_model, model.cfg.lm.hidden,
                                                  model.cfg.pruning)
+    if c.frame_window:
+        model.cfg.frame_window = int(c.frame_window)
+        model.cfg.validate()
     cfg = model.cfg
     model.train()
     head = CommandWaypointHead(cfg) if c.stage == "encoder" else None
@@ -309,17 +325,19 @@ def train(c: TrainConfig, progress: bool = True, stop_at: int | None = None) -> 
                 return cache.clip(s.route_no, s.frames)
         params = [p for p in model.parameters() if p.requires_grad]
 
-        def clip_loss(specs, sample=None):
-            b = _clip_batch(specs, store, feats_of, sampler, tok, K)
+        def clip_loss(specs, sample=None, drop_rng=None):
+            b = _clip_batch(specs, store, feats_of, sampler, tok, K, c.still_drop, drop_rng)
             with torch.autocast(**amp):
                 out = model.forward_clip(b["feats"], b["texts"], lm_frames=b["lm_frames"],
-                                         frame_valid=b["frame_valid"], sample=sample)
+                                         frame_valid=b["frame_valid"], sample=sample,
+                                         lm_only=True, fused=True)
             terms = vldrive_loss(out, b["waypoints"], b["end_labels"], cfg,
                                  frame_valid=b["frame_valid"] & b["target_valid"])
             return terms, out, b
 
         def train_loss():
-            terms, _, _ = clip_loss([sampler.sample(rng) for _ in range(c.batch)])
+            terms, _, _ = clip_loss([sampler.sample(rng) for _ in range(c.batch)],
+                                    drop_rng=rng)
             return terms.total, terms.as_floats()
 
         val_clips = vsampler.fixed(c.val_items, seed=12345) if vsampler else []
@@ -336,7 +354,7 @@ def train(c: TrainConfig, progress: bool = True, stop_at: int | None = None) -> 
                 last = out.end_logits[:, -1].float().argmax(-1)
                 acc += (last == b["end_labels"][:, -1]).tolist()
                 n_end += int(b["end_labels"][:, -1].sum())
-                fv = b["frame_valid"]
+                fv = b["frame_valid"] & out.connected
                 keep.append(float((out.keep.float().mean(-1) * fv).sum() / fv.sum()))
             model.train()
             return {"waypoint_l1": float(np.mean(l1s)) if l1s else float("nan"),
