@@ -90,7 +90,7 @@ TRAIN_PRESETS: dict[str, dict] = {
     # 20 LM frames (4 s) per clip and as the served window: 40 doubled the step time
     "mini-lm": dict(stage="lm", steps=900, batch=8, lr=1e-3, warmup=50, val_every=150,
                     ckpt_every=150, val_items=96, clip_frames=40, frame_window=20,
-                    still_drop=0.8),
+                    still_drop=1.0),
     # for tests and smoke runs
     # (one thread: tiny ops on two threads stall when another process is busy)
     "tiny-encoder": dict(stage="encoder", preset="vldrive-tiny", steps=20, batch=4, lr=3e-3,
