@@ -5,7 +5,10 @@ import json
 import math
 
 import numpy as np
+import pytest
 from PIL import Image
+
+from vldrive.config import VLDriveConfig
 
 N_FRAMES = 30
 V = 0.2            # metres per dataset frame (2 m/s at 10 Hz)
@@ -70,3 +73,16 @@ def write_dataset(root, cfg):
                       "instruction": "Mind the bike."}],
     }))
     return root
+
+
+# Shared fixtures: a test module imports them (`from dataset_helpers import cfg, root`)
+
+
+@pytest.fixture(scope="module")
+def cfg():
+    return VLDriveConfig.from_name("vldrive-tiny")
+
+
+@pytest.fixture(scope="module")
+def root(tmp_path_factory, cfg):
+    return write_dataset(tmp_path_factory.mktemp("lmdrive"), cfg)

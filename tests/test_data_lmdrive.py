@@ -10,22 +10,12 @@ import torch
 from PIL import Image
 
 from vldrive import instructions
-from vldrive.config import VLDriveConfig
 from vldrive.data.lmdrive import (LMDriveClipDataset, ego_targets, read_measurements,
                                   split_rgb_full)
 from vldrive.encoder import LMDriveEncoder
 
-from dataset_helpers import N_FRAMES, THETA_A, V, _left_turn, _straight, write_dataset  # noqa: E402,F401
-
-
-@pytest.fixture(scope="module")
-def cfg():
-    return VLDriveConfig.from_name("vldrive-tiny")
-
-
-@pytest.fixture(scope="module")
-def root(tmp_path_factory, cfg):
-    return write_dataset(tmp_path_factory.mktemp("lmdrive"), cfg)
+from dataset_helpers import (N_FRAMES, THETA_A, V, _left_turn, _straight,  # noqa: E402,F401
+                             cfg, root)
 
 
 def test_clip_count_and_bad_case(root, cfg):

@@ -8,23 +8,12 @@ import numpy as np
 import pytest
 import torch
 
-from dataset_helpers import write_dataset
+from dataset_helpers import cfg, root  # noqa: F401  (shared fixtures)
 from vldrive.checkpoint import load_checkpoint
-from vldrive.config import VLDriveConfig
 from vldrive.data.features import build_feature_cache
 from vldrive.data.frames import build_frame_store, to_encoder_inputs
 from vldrive.data.lmdrive import LMDriveClipDataset
 from vldrive.train import TRAIN_PRESETS, TrainConfig, train
-
-
-@pytest.fixture(scope="module")
-def cfg():
-    return VLDriveConfig.from_name("vldrive-tiny")
-
-
-@pytest.fixture(scope="module")
-def root(tmp_path_factory, cfg):
-    return write_dataset(tmp_path_factory.mktemp("lmdrive"), cfg)
 
 
 def _tc(root, out, recipe, **kw):
