@@ -41,7 +41,7 @@ SIDE_VIEWS = ("left", "right", "rear", "center")
 
 
 def store_key(cfg: VLDriveConfig) -> str:
-    e, sn = cfg.encoder, cfg.sensors
+    e = cfg.encoder
     d = {"v": _VERSION, "sensors": cfg.to_dict()["sensors"], "front": e.front_size,
          "side": e.side_size, "x": list(e.lidar_x_range), "y": list(e.lidar_y_range),
          "max_points": e.max_points, "k": cfg.heads.num_waypoints}
