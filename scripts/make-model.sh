@@ -18,9 +18,9 @@ export OMP_WAIT_POLICY=PASSIVE
 start=$(date +%s)
 
 # 1. data: route seeds 0… (evaluation uses seeds >= 100000), DART-style steering noise
-for spec in intersection:24 roundabout:6 highway:4 racetrack:4; do
+for spec in intersection:30 roundabout:8 highway:4 racetrack:4; do
   "$PY" -m vldrive.cli collect --out "$DATA" --scenarios "${spec%%:*}" --routes "${spec##*:}" \
-      --seed 0 --noise 0.5 --workers 2 --preset vldrive-mini
+      --seed 0 --noise 1.5 --workers 2 --preset vldrive-mini
 done
 
 # 2. encoder pre-training (per frame, command-conditioned waypoints), seed 0

@@ -200,7 +200,7 @@ def test_noise_perturbs_applied_control(dataset):
         assert all(m[i]["s"] < r["length_m"] - C.NOISE_END_M for i in pert)
         for i in pert:
             assert m[i]["steer"] != m[i]["expert_steer"]
-            assert abs(m[i]["steer"] - m[i]["expert_steer"]) <= 0.25 + 1e-6
+            assert abs(m[i]["steer"] - m[i]["expert_steer"]) <= C.NOISE_STEER[1] + 1e-6
         for d in m:
             if not d["perturbed"]:
                 assert (d["steer"], d["throttle"]) == (d["expert_steer"], d["expert_throttle"])

@@ -64,6 +64,10 @@ class TrainConfig:
     # within 1 m) from the waypoint loss: an expert waiting at a junction makes them a large
     # mode at the stop line, and an L1 fit (a median) then learns never to start again.
     still_drop: float = 0.0
+    # Encoder stage: weight of the auxiliary lane-pose loss, L1 on [lateral offset (m),
+    # heading_scale · heading error (rad)] (frames whose dataset records no pose are skipped)
+    lane_weight: float = 1.0
+    heading_scale: float = 5.0
     workers: int = 2                   # frame-store decoding processes
     threads: int = 0                   # torch threads (0: every core)
 
@@ -85,8 +89,9 @@ class TrainConfig:
 
 # Named recipes; `make model` runs "mini-encoder" then "mini-lm" (see Makefile).
 TRAIN_PRESETS: dict[str, dict] = {
-    "mini-encoder": dict(stage="encoder", preset="vldrive-mini", steps=700, batch=32, lr=2e-3,
-                         warmup=40, val_every=175, ckpt_every=175, val_items=384),
+    "mini-encoder": dict(stage="encoder", preset="vldrive-mini", steps=1200, batch=32, lr=2e-3,
+                         warmup=40, val_every=200, ckpt_every=200, val_items=384,
+                         lane_weight=1.0, heading_scale=5.0),
     # 20 LM frames (4 s) per clip and as the served window: 40 doubled the step time
     "mini-lm": dict(stage="lm", steps=900, batch=8, lr=1e-3, warmup=50, val_every=150,
                     ckpt_every=150, val_items=96, clip_frames=40, frame_window=20,
@@ -277,9 +282,24 @@ def train(c: TrainConfig, progress: bool = True, stop_at: int | None = None) -> 
             b = store.batch(items)
             x = to_encoder_inputs(b, lut)
             with torch.autocast(**amp):
-                pred = head(model.encoder(x), torch.from_numpy(b["instruction_id"]))
+                feats = model.encoder(x)                                # (B, N, C)
+                pred = head(feats, torch.from_numpy(b["instruction_id"]))
+                lane = head.lane_pose(feats).float()                    # (B, 2)
             tgt = torch.from_numpy(b["waypoints"])
-            return (pred.float() - tgt).abs().mean(), {}
+            wp_l1 = (pred.float() - tgt).abs().mean()
+            lt = torch.from_numpy(b["lane"])                            # (B, 2), NaN: absent
+            ok = torch.isfinite(lt).all(-1)                             # (B,)
+            if c.lane_weight > 0 and bool(ok.any()):
+                scale = torch.tensor([1.0, c.heading_scale])
+                err = ((lane - torch.nan_to_num(lt)).abs() * scale)[ok]   # (B_ok, 2)
+                lane_l1 = err.mean()
+                lat_l1, head_l1 = err[:, 0].mean(), err[:, 1].mean() / c.heading_scale
+            else:
+                lane_l1 = lat_l1 = head_l1 = torch.zeros(())
+            total = wp_l1 + c.lane_weight * lane_l1
+            return total, {"waypoint_l1": float(wp_l1.detach()),
+                           "lane_lateral_l1": float(lat_l1.detach()),
+                           "lane_heading_l1": float(head_l1.detach())}
 
         def train_loss():
             items = [tr[j] for j in rng.integers(0, len(tr), c.batch)]
@@ -288,13 +308,15 @@ def train(c: TrainConfig, progress: bool = True, stop_at: int | None = None) -> 
         @torch.no_grad()
         def validate():
             model.eval(), head.eval()
-            tot, n = 0.0, 0
+            tot: dict[str, float] = {}
+            n = 0
             for s in range(0, len(va), 64):
-                l, _ = frame_loss(va[s:s + 64])
-                tot += float(l) * len(va[s:s + 64])
+                _, parts = frame_loss(va[s:s + 64])
+                for k, v in parts.items():
+                    tot[k] = tot.get(k, 0.0) + v * len(va[s:s + 64])
                 n += len(va[s:s + 64])
             model.train(), head.train()
-            return {"waypoint_l1": tot / max(n, 1)}
+            return {k: v / max(n, 1) for k, v in tot.items()} or {"waypoint_l1": float("nan")}
     else:
         entries = load_entries(c.data, store)
         notices = L.read_notices(os.path.join(c.data, "notice_instruction_list.json"))

@@ -27,8 +27,10 @@ the state after the route's last tick is not a frame):
   extras: ``waypoints`` (the EXPERT's planned waypoints at this frame, 5×[x, y] in the model
   frame — x right, forward = −y — rounded to 4 decimals), ``expert_steer``, ``expert_throttle``,
   ``expert_brake`` (what the expert wanted), ``perturbed`` (bool: the applied control was the
-  noisy one), ``s`` (route progress, m) and ``instruction_id`` (the navigation instruction in
-  force);
+  noisy one), ``s`` (route progress, m), ``instruction_id`` (the navigation instruction in
+  force), and the ego's pose against the route, the encoder's auxiliary lane target:
+  ``lane_offset`` (m, signed, right of the route's centre line positive) and ``lane_heading``
+  (rad, the ego's heading minus the route's, wrapped to (−π, π]);
 * ``<route>/collect_entries.json`` — the route's own index / navigation / notice entries and
   its result (RC, IS, DS, reason, collisions): the source of the three top-level files;
 * ``dataset_index.txt`` — ``<route_dir> <n_frames>`` per route;
@@ -55,7 +57,7 @@ are kept.
 Noise (DART-style recovery data, ``--noise P``, CLI default 0.5, API default 0; 0 = off): on a route-seeded
 RNG, each tick without a perturbation starts one with probability P/20 (P ∈ [0, 20]: the
 expected starts per 2 s of unperturbed driving), lasting 5–15 ticks, adding a constant steering
-offset ±U(0.08, 0.25) to the expert's steer and scaling its throttle by U(0.5, 1.5); the
+offset ±U(0.15, 0.40) to the expert's steer and scaling its throttle by U(0.5, 1.5); the
 expert's brake is always kept. None in the first 10 ticks or the last 20 m of the route. The
 perturbed control is applied and recorded as steer / throttle / brake, while ``waypoints``
 always hold the expert's plan from the current (possibly off-course) state: recovery labels.
@@ -71,6 +73,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import re
 import shutil
@@ -92,7 +95,7 @@ MIN_SEGMENT_FRAMES = 5          # shorter navigation segments are bad cases
 NOISE_WARMUP_TICKS = 10         # no perturbation before this tick …
 NOISE_END_M = 20.0              # … nor within this many metres of the route's end
 NOISE_TICKS = (5, 15)           # a perturbation lasts this many ticks (inclusive)
-NOISE_STEER = (0.08, 0.25)      # |steering offset|
+NOISE_STEER = (0.15, 0.40)      # |steering offset|: up to ~2 m off the lane at P = 1.5
 NOISE_THROTTLE = (0.5, 1.5)     # throttle scale
 NOISE_MAX = 20.0                # P/20 is a per-tick probability
 
@@ -182,6 +185,15 @@ def _dir_bytes(path: str) -> int:
     return total
 
 
+def _lane_pose(route, position, heading: float, s: float, np) -> tuple[float, float]:
+    """(signed lateral offset (m, right positive), heading error (rad)) of the ego against the
+    route's centre line, searched near progress ``s`` (a looped route passes a point twice)."""
+    hint = int(np.searchsorted(route.s, float(s)))
+    s_p, lateral, _, _ = route.project(position, hint=hint, back=20, ahead=40)
+    dh = (float(heading) - route.heading_at(s_p) + math.pi) % (2 * math.pi) - math.pi
+    return float(lateral), float(dh)
+
+
 def collect_route(root: str, scenario: str, seed: int, sensor_spec: dict | None = None,
                   noise: float = 0.0, notices: bool = True, route_m: float | None = None,
                   max_steps: int | None = None, quality: int = 90) -> dict:
@@ -230,6 +242,7 @@ def collect_route(root: str, scenario: str, seed: int, sensor_spec: dict | None 
             ea = sim.last_expert
             wp = np.array(ea.waypoints, dtype=np.float64)
             cmd = route.point_at(float(ea.s) + COMMAND_AHEAD_M)
+            lane_off, lane_dh = _lane_pose(route, ego.position, heading, s, np)
 
             # DART-style perturbation
             near_end = s >= route.length - NOISE_END_M
@@ -263,6 +276,7 @@ def collect_route(root: str, scenario: str, seed: int, sensor_spec: dict | None 
                 "expert_steer": _r(es), "expert_throttle": _r(et),
                 "expert_brake": 1.0 if eb else 0.0, "perturbed": bool(perturbed),
                 "s": _r(s, 4), "instruction_id": iid,
+                "lane_offset": _r(lane_off, 4) + 0.0, "lane_heading": _r(lane_dh, 5) + 0.0,
             })
             if notice is not None:
                 nid, nargs = _notice_id(notice)

@@ -13,7 +13,10 @@ once, through the *serving* codec (`service.codec.SensorCodec`), and the result 
   ``speed.npy`` (n,) float32; ``waypoints.npy`` (n, K, 2) float32 targets and
   ``waypoint_valid.npy`` (n, K) bool (``vldrive.data.lmdrive.frame_targets``);
   ``instruction_id.npy`` (n,) int64 — the navigation instruction in force at each frame
-  (−1 where none), the command of encoder pre-training; ``meta.json`` with the key below.
+  (−1 where none), the command of encoder pre-training; ``lane.npy`` (n, 2) float32 — the
+  ego's [lateral offset (m), heading error (rad)] against the route, the encoder's auxiliary
+  target, NaN where the dataset does not record it (LMDrive's own data);
+  ``meta.json`` with the key below.
 * ``<store>/store.json``: the routes, in dataset order, and the key.
 
 The key hashes what decoding depends on (the sensor and encoder input settings): a store built
@@ -36,7 +39,7 @@ from . import lmdrive as L
 
 __all__ = ["FrameStore", "build_frame_store", "store_key", "to_encoder_inputs"]
 
-_VERSION = 1
+_VERSION = 2                      # 2: lane.npy
 SIDE_VIEWS = ("left", "right", "rear", "center")
 
 
@@ -110,7 +113,9 @@ def _build_route(root: str, route: str, route_no: int, n: int, entries: list[dic
     arrays = {"front": front, "sides": sides, "speed": np.maximum(m["speed"][:n], 0.0).astype(np.float32),
               "points": (np.concatenate(pts_all) if pts_all else np.zeros((0, 4), np.float16)),
               "offsets": np.asarray(offsets, np.int64), "waypoints": wps,
-              "waypoint_valid": valid, "instruction_id": _nav_ids(entries, route, n)}
+              "waypoint_valid": valid, "instruction_id": _nav_ids(entries, route, n),
+              "lane": (m["lane"][:n] if "lane" in m
+                       else np.full((n, 2), np.nan, np.float32))}
     for name, a in arrays.items():
         np.save(os.path.join(tmp, f"{name}.npy"), a)
     with open(os.path.join(tmp, "meta.json"), "w") as f:
@@ -183,6 +188,7 @@ class _Route:
     waypoints: np.ndarray
     waypoint_valid: np.ndarray
     instruction_id: np.ndarray
+    lane: np.ndarray
 
     @property
     def n(self) -> int:
@@ -202,7 +208,7 @@ class FrameStore:
             d = os.path.join(path, _route_key(route))
             arr = {name: np.load(os.path.join(d, f"{name}.npy"), mmap_mode="r")
                    for name in ("front", "sides", "points", "offsets", "speed", "waypoints",
-                                "waypoint_valid", "instruction_id")}
+                                "waypoint_valid", "instruction_id", "lane")}
             self.routes.append(_Route(route, **arr))
         self.route_no = {r.name: i for i, r in enumerate(self.routes)}
         self.frames = [(i, f) for i, r in enumerate(self.routes) for f in range(r.n)]
@@ -213,7 +219,7 @@ class FrameStore:
     def batch(self, items: list[tuple[int, int]]) -> dict[str, np.ndarray]:
         """Raw arrays for frames [(route no, frame)]: front (B,F,F,3) u8, sides (B,4,S,S,3) u8,
         points list of (P_b, 4) f16, speed (B,), waypoints (B,K,2), waypoint_valid (B,K),
-        instruction_id (B,)."""
+        instruction_id (B,), lane (B,2) (NaN: not recorded)."""
         rs = [(self.routes[i], f) for i, f in items]
         return {
             "front": np.stack([r.front[f] for r, f in rs]),
@@ -223,6 +229,7 @@ class FrameStore:
             "waypoints": np.stack([r.waypoints[f] for r, f in rs]),
             "waypoint_valid": np.stack([r.waypoint_valid[f] for r, f in rs]),
             "instruction_id": np.asarray([r.instruction_id[f] for r, f in rs], np.int64),
+            "lane": np.stack([r.lane[f] for r, f in rs]).astype(np.float32),
         }
 
 

@@ -168,7 +168,9 @@ def _render(instruction_id: int, args: Any) -> str:
 def read_measurements(path: str) -> dict[str, np.ndarray]:
     """``measurements_all.json`` (list of per-frame dicts, or dict of lists) →
     {gps_x, gps_y, theta, speed: float64 arrays (n_frames,)} (+ ``waypoints`` (n_frames, K, 2)
-    float32 when every frame records them)."""
+    float32 when every frame records them, + ``lane`` (n_frames, 2) float32 [lane_offset,
+    lane_heading] — the ego's pose against the route, ``vldrive collect``'s auxiliary target —
+    when every frame records both)."""
     with open(path, encoding="utf-8") as f:
         data = _parse_json(f.read(), path)
     out = {}
@@ -207,6 +209,16 @@ def read_measurements(path: str) -> dict[str, np.ndarray]:
             raise ValueError(f"{path}: waypoints must be K x 2 finite numbers per frame, "
                              f"got shape {w.shape}")
         out["waypoints"] = w
+    if isinstance(data, list) and data and all("lane_offset" in d and "lane_heading" in d
+                                               for d in data):
+        try:
+            ln = np.asarray([[d["lane_offset"], d["lane_heading"]] for d in data],
+                            dtype=np.float32)
+        except (TypeError, ValueError):
+            raise ValueError(f"{path}: lane_offset / lane_heading must be numbers") from None
+        if not np.isfinite(ln).all():
+            raise ValueError(f"{path}: lane_offset / lane_heading must be finite numbers")
+        out["lane"] = ln
     return out
 
 
