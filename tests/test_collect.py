@@ -208,6 +208,46 @@ def test_noise_perturbs_applied_control(dataset):
     # without noise nothing is perturbed (checked on the accumulation routes below too)
 
 
+def test_lane_pose_against_the_route(dataset, cfg):
+    """lane_offset / lane_heading = the ego's pose against the route's centre line, checked
+    against a brute-force projection onto the route sampled every 2 cm; the reader and the
+    frame store hand them on as ``lane``."""
+    import math
+
+    from sim.scenarios import make_scenario
+    from vldrive.data.frames import build_frame_store
+    root, sums = dataset
+    moved = 0.0
+    for (name, seed, m), s in zip((HIGHWAY, JUNCTION), sums):
+        route = make_scenario(name, seed, route_m=m).route
+        dense_s = np.arange(0.0, route.length, 0.02)
+        dense = route.points_at(dense_s)                                # (D, 2)
+        meas = _meas(root, _route(name, seed))
+        for d in meas:
+            p = np.array([d["gps_x"], d["gps_y"]])
+            j = int(np.argmin(((dense - p) ** 2).sum(1)))
+            dist = float(np.linalg.norm(dense[j] - p))
+            h = route.heading_at(dense_s[j])
+            right = np.array([-math.sin(h), math.cos(h)])
+            assert abs(abs(d["lane_offset"]) - dist) < 0.03
+            if dist > 0.05:       # the sign: right of the centre line is positive
+                assert math.copysign(1.0, d["lane_offset"]) == math.copysign(1.0, (p - dense[j]) @ right)
+            dh = (d["theta"] - h + math.pi) % (2 * math.pi) - math.pi
+            assert abs(d["lane_heading"] - dh) < 0.02
+            moved = max(moved, abs(d["lane_offset"]))
+        lane = read_measurements(os.path.join(root, _route(name, seed),
+                                              "measurements_all.json"))["lane"]
+        np.testing.assert_allclose(lane, [[d["lane_offset"], d["lane_heading"]] for d in meas],
+                                   atol=1e-6)
+    assert moved > 0.2          # the noise took the car off the centre line
+    store = build_frame_store(str(root), cfg, out=str(root / ".store-lane"), progress=False)
+    for r in store.routes:
+        meas = _meas(root, r.name)
+        np.testing.assert_allclose(np.asarray(r.lane),
+                                   [[d["lane_offset"], d["lane_heading"]] for d in meas[:r.n]],
+                                   atol=1e-6)
+
+
 def test_reproducible(dataset, spec, tmp_path):
     root, _ = dataset
     name, seed, m = HIGHWAY

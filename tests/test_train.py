@@ -17,8 +17,8 @@ from vldrive.train import TRAIN_PRESETS, TrainConfig, train
 
 
 def _tc(root, out, recipe, **kw):
-    return TrainConfig(data=str(root), out=str(out), val_fraction=0.5,
-                       **{**TRAIN_PRESETS[recipe], **kw})
+    return TrainConfig(data=str(root), out=str(out),
+                       **{"val_fraction": 0.5, **TRAIN_PRESETS[recipe], **kw})
 
 
 def test_frame_store_equals_the_reader(root, cfg):
@@ -83,6 +83,30 @@ def test_encoder_stage_lowers_loss_and_resumes(root, tmp_path):
     assert [r["step"] for r in h_a] == list(range(1, 21))
     np.testing.assert_allclose([r["loss"] for r in h_a], [r["loss"] for r in hist["train"]],
                                rtol=1e-4)
+
+
+def test_encoder_stage_lane_loss_only_where_recorded(root, tmp_path):
+    """LMDrive's own layout records no lane pose: the auxiliary term is skipped (the loss is the
+    waypoint L1 alone); a route collected by `vldrive collect` records it and the loss is
+    waypoint L1 + lane_weight · (lateral L1 + heading_scale · heading L1)."""
+    from vldrive.data import collect as C
+    train(_tc(root, tmp_path / "no-lane", "tiny-encoder", steps=3, val_every=3),
+          progress=False)
+    rec = json.loads((tmp_path / "no-lane" / "history.json").read_text())["train"]
+    for r in rec:
+        assert r["lane_lateral_l1"] == 0.0 and r["lane_heading_l1"] == 0.0
+        assert r["loss"] == pytest.approx(r["waypoint_l1"], rel=1e-6)
+    data = tmp_path / "collected"
+    C.collect(data, "intersection-right", routes=1, seed=2,
+              sensor_spec=C.resolve_sensor_spec("vldrive-tiny"), noise=2.0, route_m=30.0,
+              progress=False)
+    train(_tc(data, tmp_path / "lane", "tiny-encoder", steps=3, val_every=3, val_fraction=0.0,
+              lane_weight=0.5, heading_scale=4.0), progress=False)
+    rec = json.loads((tmp_path / "lane" / "history.json").read_text())["train"]
+    for r in rec:
+        assert r["lane_lateral_l1"] > 0.0 and r["lane_heading_l1"] > 0.0
+        want = r["waypoint_l1"] + 0.5 * (r["lane_lateral_l1"] + 4.0 * r["lane_heading_l1"])
+        assert r["loss"] == pytest.approx(want, rel=1e-5)
 
 
 def test_lm_stage_lowers_loss_writes_loadable_checkpoint_and_resumes(root, tmp_path):

@@ -66,7 +66,7 @@ class TrainConfig:
     still_drop: float = 0.0
     # Encoder stage: weight of the auxiliary lane-pose loss, L1 on [lateral offset (m),
     # heading_scale · heading error (rad)] (frames whose dataset records no pose are skipped)
-    lane_weight: float = 1.0
+    lane_weight: float = 0.5
     heading_scale: float = 5.0
     workers: int = 2                   # frame-store decoding processes
     threads: int = 0                   # torch threads (0: every core)
@@ -91,7 +91,7 @@ class TrainConfig:
 TRAIN_PRESETS: dict[str, dict] = {
     "mini-encoder": dict(stage="encoder", preset="vldrive-mini", steps=1200, batch=32, lr=2e-3,
                          warmup=40, val_every=200, ckpt_every=200, val_items=384,
-                         lane_weight=1.0, heading_scale=5.0),
+                         lane_weight=0.5, heading_scale=5.0),
     # 20 LM frames (4 s) per clip and as the served window: 40 doubled the step time
     "mini-lm": dict(stage="lm", steps=900, batch=8, lr=1e-3, warmup=50, val_every=150,
                     ckpt_every=150, val_items=96, clip_frames=40, frame_window=20,
@@ -292,8 +292,8 @@ def train(c: TrainConfig, progress: bool = True, stop_at: int | None = None) -> 
             if c.lane_weight > 0 and bool(ok.any()):
                 scale = torch.tensor([1.0, c.heading_scale])
                 err = ((lane - torch.nan_to_num(lt)).abs() * scale)[ok]   # (B_ok, 2)
-                lane_l1 = err.mean()
                 lat_l1, head_l1 = err[:, 0].mean(), err[:, 1].mean() / c.heading_scale
+                lane_l1 = err[:, 0].mean() + err[:, 1].mean()
             else:
                 lane_l1 = lat_l1 = head_l1 = torch.zeros(())
             total = wp_l1 + c.lane_weight * lane_l1
