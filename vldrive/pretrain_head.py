@@ -4,17 +4,18 @@ LMDrive's encoder arrives pre-trained on perception and waypoint tasks and stays
 the language model trains. There are no such weights here, so the default model's encoder is
 pre-trained first, per frame, on the task the whole model later solves: the expert's waypoints —
 conditioned on the navigation command in force (the instruction id), because one frame at a
-junction does not say which way to go. The head reads the encoder's learned query tokens (the
-traffic-light query and the waypoint queries, which attend to the whole BEV) plus the mean of
-the BEV tokens; the encoder must therefore carry everything a command-conditioned planner
-needs, which is what the connector and the LM read afterwards.
+junction does not say which way to go. The head reads every
+output token (flattened, so that *where* something is in the BEV grid survives: the first
+version read the learned queries plus the mean of the BEV tokens, and never learned where the
+car stood in its lane), plus the command; the encoder must therefore carry everything a
+command-conditioned planner needs, which is what the connector and the LM read afterwards.
 
 A second, command-free output reads the same tokens and predicts the ego's pose against the
-route (lateral offset in m, heading error in rad; ``vldrive collect`` records both). Without it
-the first model learned the mean path and ignored where the car stood in its lane: offsetting
-the ego by ±2 m or turning it by ±0.4 rad did not move its waypoints. Supervising the pose
-makes the encoder's tokens carry it, so the LM stage can learn the recovery the waypoint
-targets ask for.
+route (lateral offset in m, heading error in rad; ``vldrive collect`` records both). The first
+shipped model ignored its pose entirely: offsetting the ego by ±2 m or turning it by ±0.4 rad
+did not move its waypoints, so it drifted out of its lane after every turn. Supervising the
+pose makes the encoder's tokens carry it, so the LM stage can learn the recovery that the
+waypoint targets ask for.
 """
 from __future__ import annotations
 
@@ -29,29 +30,23 @@ class CommandWaypointHead(nn.Module):
     def __init__(self, cfg: VLDriveConfig, hidden: int = 512):
         super().__init__()
         e = cfg.encoder
-        self.n_queries = 1 + e.num_waypoint_queries
+        self.n_tokens = e.n_tokens
         self.k = cfg.heads.num_waypoints
         d = e.d_model
         self.command = nn.Embedding(len(INSTRUCTIONS) + 1, d)         # index 0: no instruction
-        self.mlp = nn.Sequential(nn.Linear((self.n_queries + 2) * d, hidden), nn.ReLU(),
+        self.mlp = nn.Sequential(nn.Linear((self.n_tokens + 1) * d, hidden), nn.ReLU(),
                                  nn.Linear(hidden, hidden), nn.ReLU(),
                                  nn.Linear(hidden, 2 * self.k))
-        self.lane = nn.Sequential(nn.Linear((self.n_queries + 1) * d, 256), nn.ReLU(),
+        self.lane = nn.Sequential(nn.Linear(self.n_tokens * d, 256), nn.ReLU(),
                                   nn.Linear(256, 2))
-
-    def _pooled(self, feats: torch.Tensor) -> torch.Tensor:
-        B = feats.shape[0]
-        queries = feats[:, -self.n_queries:].reshape(B, -1)           # (B, Q·C)
-        bev = feats[:, :-self.n_queries].mean(1)                        # (B, C)
-        return torch.cat([queries, bev], dim=-1)                        # (B, (Q+1)·C)
 
     def forward(self, feats: torch.Tensor, instruction_id: torch.Tensor) -> torch.Tensor:
         """feats (B, N, C) encoder output, instruction_id (B,) in [−1, 65) → (B, K, 2)."""
         B = feats.shape[0]
         cmd = self.command(instruction_id.clamp(min=-1) + 1)            # (B, C)
-        x = torch.cat([self._pooled(feats), cmd.to(feats.dtype)], dim=-1)
+        x = torch.cat([feats.reshape(B, -1), cmd.to(feats.dtype)], dim=-1)   # (B, (N+1)·C)
         return self.mlp(x).view(B, self.k, 2)
 
     def lane_pose(self, feats: torch.Tensor) -> torch.Tensor:
         """feats (B, N, C) → (B, 2): [lateral offset (m), heading error (rad)], no command."""
-        return self.lane(self._pooled(feats))
+        return self.lane(feats.reshape(feats.shape[0], -1))
