@@ -3,8 +3,10 @@
 # the simulator's expert collects the data, then the two training stages run. Every seed is
 # fixed, so the same commands give the same data (byte for byte) and, on the same machine and
 # torch build, the same weights. `make model` runs this when the checkpoint is missing.
-# Measured on the 2-core dev machine: collect ~4 min (24k frames), frame store 1.5 min,
-# encoder 700 steps ~13.5 min, feature cache ~4.5 min, LM stage 900 steps ~15 min: ~38 min.
+# Measured on the 2-core dev machine: collect ~6 min (30k frames), frame store ~2.5 min,
+# encoder 1200 steps ~35 min, feature cache ~7 min, LM stage 900 steps ~15-20 min: ~70 min.
+# (The checkpoint is committed, so `make serve` never waits for this; the 40-minute recipe of
+# the first model, 700 encoder steps on 24k frames, did not learn to keep its lane.)
 # Run it alone: a second busy process makes 2-thread torch collapse (7 s instead of 1 s a step).
 #   MODEL_WORK   where the data and the runs go (default .cache/model; ~4 GB)
 #   MODEL_OUT    the checkpoint directory written at the end (default checkpoints/vldrive-mini)
