@@ -149,3 +149,5 @@ def test_bad_config_names_the_field(root, tmp_path):
         TrainConfig(data=str(root), steps=0).validate()
     with pytest.raises(ValueError, match="^data: a dataset directory is required"):
         TrainConfig().validate()
+    with pytest.raises(ValueError, match=r"^lane_weight: must be >= 0, got -1\.0"):
+        TrainConfig(data=str(root), lane_weight=-1.0).validate()
