@@ -4,11 +4,11 @@ LMDrive's encoder arrives pre-trained on perception and waypoint tasks and stays
 the language model trains. There are no such weights here, so the default model's encoder is
 pre-trained first, per frame, on the task the whole model later solves: the expert's waypoints —
 conditioned on the navigation command in force (the instruction id), because one frame at a
-junction does not say which way to go. The head reads every
-output token (flattened, so that *where* something is in the BEV grid survives: the first
-version read the learned queries plus the mean of the BEV tokens, and never learned where the
-car stood in its lane), plus the command; the encoder must therefore carry everything a
-command-conditioned planner needs, which is what the connector and the LM read afterwards.
+junction does not say which way to go. The head reads every output token, flattened, so that
+*where* something is in the BEV grid survives (the first version read the learned queries plus
+the mean of the BEV tokens, and never learned where the car stood in its lane), plus the
+command; the encoder must therefore carry everything a command-conditioned planner needs, which
+is what the connector and the LM read afterwards.
 
 A second, command-free output reads the same tokens and predicts the ego's pose against the
 route (lateral offset in m, heading error in rad; ``vldrive collect`` records both). The first
