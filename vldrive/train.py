@@ -93,8 +93,7 @@ class TrainConfig:
 # Named recipes; `make model` runs "mini-encoder" then "mini-lm" (see Makefile).
 TRAIN_PRESETS: dict[str, dict] = {
     "mini-encoder": dict(stage="encoder", preset="vldrive-mini", steps=1200, batch=32, lr=2e-3,
-                         warmup=40, val_every=200, ckpt_every=200, val_items=384,
-                         lane_weight=0.5, heading_scale=5.0),
+                         warmup=40, val_every=200, ckpt_every=200, val_items=384),
     # 20 LM frames (4 s) per clip and as the served window: 40 doubled the step time
     "mini-lm": dict(stage="lm", steps=900, batch=8, lr=1e-3, warmup=50, val_every=150,
                     ckpt_every=150, val_items=96, clip_frames=40, frame_window=20,
@@ -293,10 +292,9 @@ def train(c: TrainConfig, progress: bool = True, stop_at: int | None = None) -> 
             lt = torch.from_numpy(b["lane"])                            # (B, 2), NaN: absent
             ok = torch.isfinite(lt).all(-1)                             # (B,)
             if c.lane_weight > 0 and bool(ok.any()):
-                scale = torch.tensor([1.0, c.heading_scale])
-                err = ((lane - torch.nan_to_num(lt)).abs() * scale)[ok]   # (B_ok, 2)
-                lat_l1, head_l1 = err[:, 0].mean(), err[:, 1].mean() / c.heading_scale
-                lane_l1 = err[:, 0].mean() + err[:, 1].mean()
+                err = (lane - torch.nan_to_num(lt)).abs()[ok]            # (B_ok, 2)
+                lat_l1, head_l1 = err[:, 0].mean(), err[:, 1].mean()
+                lane_l1 = lat_l1 + c.heading_scale * head_l1
             else:
                 lane_l1 = lat_l1 = head_l1 = torch.zeros(())
             total = wp_l1 + c.lane_weight * lane_l1
