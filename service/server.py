@@ -48,6 +48,8 @@ def load_model(s: ServerSettings):
         tok = default_tokenizer()
         log.warning("no checkpoint: %s with RANDOM weights (seed %d); `make model` builds the "
                     "default model", s.preset, s.seed)
+    if s.fast_encoder:
+        model.use_fast_encoder()
     return model, tok
 
 

@@ -31,6 +31,9 @@ class ServerSettings:
     # when a simulator shares it, use 1 (two busy processes × 2 threads collapse on 2 cores).
     threads: int = 0                     # 0 = all cores
     warmup: bool = True
+    # the encoder's inference fast path (vldrive.fast_encoder: folded BN, cropped LiDAR
+    # convs, sort-free pillars; equal to the eager encoder up to float rounding)
+    fast_encoder: bool = True
     seed: int = 0                        # random init of a preset without checkpoint
     log_level: str = "info"
     drain_timeout_s: float = 20.0

@@ -434,16 +434,19 @@ class LMDriveEncoder(nn.Module):
             nn.init.normal_(p, std=0.02)
 
     # --------------------------------------------------------------------------------------
-    def _views(self, x: Mapping[str, Tensor], dtype, dev, capture) -> Tensor:
-        """Camera tokens in memory order → (L, B, C), L = f² + 1 + 4·(s² + 1)."""
+    def _views(self, x: Mapping[str, Tensor], dtype, dev, capture, camera=None) -> Tensor:
+        """Camera tokens in memory order → (L, B, C), L = f² + 1 + 4·(s² + 1).
+        ``camera``: the backbone to run (default ``rgb_backbone``; the fast path passes its
+        folded copy)."""
+        camera = camera or self.rgb_backbone
         B = x["rgb_front"].shape[0]
         front = x["rgb_front"].to(dev, dtype)                          # (B, 3, F, F)
         # The four side views share a size: one backbone pass over (4B, 3, S, S) — BN is in
         # eval mode, so batching the views is exact up to float summation order.
         sides = torch.cat([x[f"rgb_{v}"].to(dev, dtype) for v in ("left", "right", "center",
                                                                   "rear")], dim=0)
-        tf, gf = self.rgb_patch_embed(self.rgb_backbone(front))         # (B,C,f,f), (B,C,1)
-        ts, gs = self.rgb_patch_embed(self.rgb_backbone(sides))         # (4B,C,s,s), (4B,C,1)
+        tf, gf = self.rgb_patch_embed(camera(front))                    # (B,C,f,f), (B,C,1)
+        ts, gs = self.rgb_patch_embed(camera(sides))                    # (4B,C,s,s), (4B,C,1)
         per_view = {"front": (tf, gf)}
         for i, v in enumerate(("left", "right", "center", "rear")):
             per_view[v] = (ts[i * B:(i + 1) * B], gs[i * B:(i + 1) * B])
@@ -463,7 +466,11 @@ class LMDriveEncoder(nn.Module):
             tokens.append(g.permute(2, 0, 1))                          # (1, B, C)
         return torch.cat(tokens, dim=0)                                # (L, B, C)
 
-    def _forward(self, x: Mapping[str, Tensor], capture: Optional[dict] = None) -> Tensor:
+    def _forward(self, x: Mapping[str, Tensor], capture: Optional[dict] = None,
+                 backbones=None) -> Tensor:
+        """``backbones``: (camera, lidar) replacements for ``rgb_backbone`` and
+        ``lidar_backbone`` with the same inputs and outputs (vldrive.fast_encoder); the
+        transformer and the embeddings are always this module's."""
         missing = [k for k in INPUT_KEYS if k not in x]
         if missing:
             raise ValueError(f"encoder input: missing key {missing[0]!r}")
@@ -473,10 +480,15 @@ class LMDriveEncoder(nn.Module):
         B = x["rgb_front"].shape[0]
         C = cfg.d_model
 
-        memory_in = self._views(x, dtype, dev, capture)                # (118, B, C)
+        camera, lidar = backbones if backbones is not None else (None, None)
+        memory_in = self._views(x, dtype, dev, capture, camera)        # (118, B, C)
         memory = self.encoder(memory_in)                               # (118, B, C)
 
-        bev = self.lidar_backbone(x["lidar"].to(dev), x["num_points"], dtype, capture)
+        if lidar is None:
+            bev = self.lidar_backbone(x["lidar"].to(dev), x["num_points"], dtype, capture)
+        else:
+            bev = lidar(x["lidar"].to(dev), x["num_points"], dtype)
+        # (B, C, 50, 50) at LMDrive's sizes
         n = bev.shape[-1]                                              # 50
         bev_pos = sine_position_encoding(n, n, C // 2, device=dev).to(dtype)   # (C, n, n)
         bev_tok = (bev + bev_pos[None]).flatten(2).permute(2, 0, 1)    # (n², B, C)

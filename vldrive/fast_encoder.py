@@ -1,0 +1,213 @@
+"""Inference fast path of `LMDriveEncoder`: the same function, fewer and cheaper operations.
+
+Built once from a loaded (eval-mode) encoder by :func:`build_fast_encoder`; it holds derived
+copies of the weights (never saved, never loaded) and computes what ``LMDriveEncoder.forward``
+computes, equal to it up to float rounding (fp32: ≲ 1e-5; tests/test_fast_encoder.py).
+Serving uses it; training and the reference tests use the eager encoder. What it changes,
+each measured by bench/encoder.py:
+
+* **Conv + BN folding (cameras).** Every ResNet-d BatchNorm directly follows a convolution, so
+  in eval mode it is an affine map folded into that convolution's weight and bias: 27 fewer
+  passes over the activations per view.
+* **channels_last** for the camera convolutions (oneDNN's native layout: no reorders between
+  layers).
+* **LiDAR: compute only what the crop keeps.** The BEV map is cropped ``[c:-c]`` after the
+  2×2 stride-2 ``reduce_size`` conv, so only a ``2(R-2c)``-wide window of the stride-2 map and a
+  one-pixel halo of the 3×3 ``output`` conv's input are ever read: ``output`` and
+  ``reduce_size`` run on that window only (at the shipped sizes 42² of 60² pixels: ~half the
+  FLOPs of the whole encoder were spent on cells the crop throws away).
+* **Pillars without a sort.** ``torch.unique`` over the points' pillar keys is replaced by a
+  dense (B, G+1, G+1) grid indexed by the key itself (the grid is small: 120² cells per frame
+  at the shipped sizes), and the PointNet's BatchNorms are folded into its linears.
+
+BatchNorms that follow a ReLU (the LiDAR conv stack: Conv → ReLU → BN) cannot fold into the
+conv before them, and folding them into the next conv is inexact at the zero-padded border;
+they stay as they are.
+"""
+from __future__ import annotations
+
+import copy
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from .encoder import LMDriveEncoder, LidarModel, PointPillarNet, ResNetD
+
+__all__ = ["FastEncoder", "build_fast_encoder", "fold_conv_bn"]
+
+
+def fold_conv_bn(conv: nn.Conv2d, bn: nn.BatchNorm2d) -> nn.Conv2d:
+    """conv followed by eval-mode bn → one conv with bias (computed in float64)."""
+    w = conv.weight.detach().double()
+    b = conv.bias.detach().double() if conv.bias is not None else torch.zeros(
+        w.shape[0], dtype=torch.float64, device=w.device)
+    scale = bn.weight.detach().double() / torch.sqrt(bn.running_var.double() + bn.eps)
+    shift = bn.bias.detach().double() - bn.running_mean.double() * scale
+    out = nn.Conv2d(conv.in_channels, conv.out_channels, conv.kernel_size, conv.stride,
+                    conv.padding, conv.dilation, conv.groups, bias=True,
+                    padding_mode=conv.padding_mode, device=w.device, dtype=conv.weight.dtype)
+    with torch.no_grad():
+        out.weight.copy_((w * scale[:, None, None, None]).to(conv.weight.dtype))
+        out.bias.copy_((b * scale + shift).to(conv.weight.dtype))
+    return out
+
+
+def _fold_linear_bn(lin: nn.Linear, bn: nn.BatchNorm1d) -> nn.Linear:
+    w, b = lin.weight.detach().double(), lin.bias.detach().double()
+    scale = bn.weight.detach().double() / torch.sqrt(bn.running_var.double() + bn.eps)
+    shift = bn.bias.detach().double() - bn.running_mean.double() * scale
+    out = nn.Linear(lin.in_features, lin.out_features, device=w.device, dtype=lin.weight.dtype)
+    with torch.no_grad():
+        out.weight.copy_((w * scale[:, None]).to(lin.weight.dtype))
+        out.bias.copy_((b * scale + shift).to(lin.weight.dtype))
+    return out
+
+
+def _folded_resnet(src: ResNetD) -> ResNetD:
+    """A copy of the ResNet-d with every BatchNorm folded into the conv before it."""
+    r = copy.deepcopy(src)
+    stem = r.conv1
+    r.conv1 = nn.Sequential(fold_conv_bn(stem[0], stem[1]), nn.ReLU(inplace=True),
+                            fold_conv_bn(stem[3], stem[4]), nn.ReLU(inplace=True),
+                            fold_conv_bn(stem[6], r.bn1))
+    r.bn1 = nn.Identity()
+    for i in range(1, 5):
+        for blk in getattr(r, f"layer{i}"):
+            blk.conv1, blk.bn1 = fold_conv_bn(blk.conv1, blk.bn1), nn.Identity()
+            blk.conv2, blk.bn2 = fold_conv_bn(blk.conv2, blk.bn2), nn.Identity()
+            blk.conv3, blk.bn3 = fold_conv_bn(blk.conv3, blk.bn3), nn.Identity()
+            if blk.downsample is not None:
+                pool, conv, bn = blk.downsample
+                blk.downsample = nn.Sequential(pool, fold_conv_bn(conv, bn))
+    return r.to(memory_format=torch.channels_last)
+
+
+class FastPillars(nn.Module):
+    """`PointPillarNet` with a dense pillar grid instead of ``torch.unique``.
+
+    Same decoration, same float32 bucketing, same canvas layout, including the original's
+    quirks: the swapped pillar centres, and pillars at index G (a coordinate rounding up to
+    the range's end) clamped onto the last canvas row / column, where — as in the original's
+    sorted write — the pillar with the larger key wins."""
+
+    def __init__(self, src: PointPillarNet):
+        super().__init__()
+        self.min_x, self.max_x = src.min_x, src.max_x
+        self.min_y, self.max_y = src.min_y, src.max_y
+        self.ppm, self.grid = src.ppm, src.grid
+        net = src.point_net.net
+        self.lin1 = _fold_linear_bn(net[0], net[1])
+        self.lin2 = _fold_linear_bn(net[3], net[4])
+
+    def forward(self, lidar: Tensor, num_points: Tensor, dtype: torch.dtype) -> Tensor:
+        B, P, _ = lidar.shape
+        G, S = self.grid, self.grid + 1
+        dev = lidar.device
+        pts = lidar.float()                                            # (B, P, 4)
+        n = num_points.reshape(B, 1).to(dev)
+        x, y = pts[..., 0], pts[..., 1]
+        valid = torch.arange(P, device=dev)[None, :] < n               # (B, P) ragged rows
+        valid &= (x >= self.min_x) & (x < self.max_x) & (y >= self.min_y) & (y < self.max_y)
+        b_idx, p_idx = valid.nonzero(as_tuple=True)                     # (N,)
+        p = pts[b_idx, p_idx]                                           # (N, 4)
+        mins = torch.tensor([self.min_x, self.min_y], dtype=torch.float32, device=dev)
+        ixy = ((p[:, :2] - mins) * self.ppm).long()                     # (N, 2) ∈ [0, G]
+        ix, iy = ixy[:, 0], ixy[:, 1]
+        # dense cell id over (b, G - ix, iy): canvas row G-1-ix is cell row G-ix minus one, so
+        # the canvas is a slice of the grid; cell row 0 (ix = G) clamps onto canvas row 0
+        key = (b_idx * S + (G - ix)) * S + iy                           # (N,)
+        cells = B * S * S
+        xyz = p[:, :3]
+        count = torch.bincount(key, minlength=cells).to(torch.float32)  # (cells,)
+        total = torch.zeros(cells, 3, dtype=torch.float32, device=dev).index_add_(0, key, xyz)
+        mean = total[key] / count[key, None]                            # (N, 3) pillar mean
+        x_centre = iy.to(torch.float32) / self.ppm + self.min_x         # swapped, as the original
+        y_centre = ix.to(torch.float32) / self.ppm + self.min_y
+        feats = torch.cat([p, xyz - mean, p[:, 0:1] - x_centre[:, None],
+                           p[:, 1:2] - y_centre[:, None]], dim=1)       # (N, 9)
+        f = F.relu(self.lin2(F.relu(self.lin1(feats.to(dtype)))))       # (N, C), ≥ 0
+        C = f.shape[1]
+        # every value is ≥ 0 after the ReLU, so a zero-initialised amax equals the per-pillar
+        # max where a pillar has points, and empty cells stay 0 as on the original's canvas
+        grid = torch.zeros(cells, C, dtype=f.dtype, device=dev).scatter_reduce_(
+            0, key[:, None].expand(-1, C), f, "amax").view(B, S, S, C)  # (B, G-ix, iy, C)
+        occupied = (count > 0).view(B, S, S)
+        # index G clamps onto index G-1 (canvas row 0 for ix, column G-1 for iy). The original
+        # writes pillars in increasing (ix, iy) order, so at a shared cell the larger index
+        # wins: first the iy = G column over iy = G-1, then the ix = G row over ix = G-1.
+        last_col = occupied[:, :, G]                                    # (B, S)
+        grid[:, :, G - 1] = torch.where(last_col[..., None], grid[:, :, G], grid[:, :, G - 1])
+        top = occupied[:, 0, :G].clone()                                # (B, G) ix = G present
+        top[:, G - 1] |= last_col[:, 0]
+        grid[:, 1, :G] = torch.where(top[..., None], grid[:, 0, :G], grid[:, 1, :G])
+        # (B, G, G, C) in memory = the canvas (B, C, G, G) in channels_last: no copy
+        canvas = grid[:, 1:, :G].contiguous()
+        return canvas.permute(0, 3, 1, 2)                               # (B, C, G, G)
+
+
+class FastLidar(nn.Module):
+    """`LidarModel` computing only the crop the BEV keeps (see the module docstring)."""
+
+    def __init__(self, src: LidarModel):
+        super().__init__()
+        self.pillars = FastPillars(src.point_pillar_net)
+        bb = src.backbone
+        self.conv1, self.conv2, self.conv3 = bb.conv1, bb.conv2, bb.conv3
+        self.upconv1, self.upconv2, self.upconv3 = bb.upconv1, bb.upconv2, bb.upconv3
+        out_conv = bb.output[0]
+        # the output conv runs unpadded on a window that carries its own halo
+        self.out_conv = nn.Conv2d(out_conv.in_channels, out_conv.out_channels, 3, padding=0,
+                                  bias=False, device=out_conv.weight.device,
+                                  dtype=out_conv.weight.dtype)
+        with torch.no_grad():
+            self.out_conv.weight.copy_(out_conv.weight)
+        self.out_rest = nn.Sequential(*list(bb.output)[1:])             # ReLU, BN
+        self.reduce_size = src.reduce_size
+        self.crop = src.crop
+
+    def forward(self, lidar: Tensor, num_points: Tensor, dtype: torch.dtype) -> Tensor:
+        canvas = self.pillars(lidar, num_points, dtype)                 # (B, Cp, G, G)
+        x1 = self.conv1(canvas)                                         # (B, c1, G/2, G/2)
+        x2 = self.conv2(x1)
+        x3 = self.conv3(x2)
+        H = x1.shape[-1]                                                # stride-2 size
+        R = H // 2                                                      # reduce_size output
+        c = self.crop
+        # rows [c, R-c) of the BEV read rows [2c, 2(R-c)) of the output conv, which read
+        # rows [2c-1, 2(R-c)+1) of its input; outside the map that is the conv's zero padding
+        lo, hi = 2 * c - 1, 2 * (R - c) + 1
+        a, b = max(lo, 0), min(hi, H)
+        pad = (a - lo, hi - b, a - lo, hi - b)                          # (left, right, top, bottom)
+        up = torch.cat([self.upconv1(x1[:, :, a:b, a:b]),
+                        self.upconv2(x2)[:, :, a:b, a:b],
+                        self.upconv3(x3)[:, :, a:b, a:b]], dim=1)       # (B, 3·up, w, w)
+        if any(pad):
+            up = F.pad(up, pad)
+        feat = self.out_rest(self.out_conv(up))                         # (B, 192, 2(R-2c), ·)
+        return self.reduce_size(feat)                                   # (B, C, R-2c, R-2c)
+
+
+class FastEncoder(nn.Module):
+    """``forward(x)`` = ``LMDriveEncoder.forward(x)`` (eval mode), faster."""
+
+    def __init__(self, enc: LMDriveEncoder):
+        super().__init__()
+        if enc.training:
+            raise ValueError("encoder: the fast path is for inference; call .eval() first")
+        self.src = enc                        # shares the transformer and embedding weights
+        self.backbone = _folded_resnet(enc.rgb_backbone)
+        self.lidar = FastLidar(enc.lidar_backbone)
+
+    def forward(self, x) -> Tensor:
+        enc = self.src
+        # the eager encoder's forward with the two backbones swapped for the fast ones
+        return enc._forward(x, backbones=(self._camera, self.lidar))
+
+    def _camera(self, imgs: Tensor) -> Tensor:
+        return self.backbone(imgs.contiguous(memory_format=torch.channels_last))
+
+
+def build_fast_encoder(enc: LMDriveEncoder) -> FastEncoder:
+    with torch.no_grad():
+        return FastEncoder(enc).eval()
