@@ -72,8 +72,22 @@ class VLDrive(nn.Module):
 
     # ------------------------------------------------------------------ shared pieces
     def encode(self, inputs: dict) -> torch.Tensor:
-        """Sensor dict (see encoder.py) → features (B, N, C)."""
+        """Sensor dict (see encoder.py) → features (B, N, C). In eval mode, after
+        `use_fast_encoder()`, through the inference fast path (vldrive.fast_encoder)."""
+        fast = self.__dict__.get("_fast_encoder")
+        if fast is not None and not self.training:
+            return fast(inputs)
         return self.encoder(inputs)
+
+    def use_fast_encoder(self, enable: bool = True) -> "VLDrive":
+        """Build (or drop) the encoder's inference fast path: folded, cropped copies of the
+        backbones, equal to the eager encoder up to float rounding. Build it after the final
+        dtype / device move and weight load: it copies the weights it folds. It is kept out
+        of the module tree (never in state_dict, never trained)."""
+        from .fast_encoder import build_fast_encoder
+        self.__dict__["_fast_encoder"] = (build_fast_encoder(self.encoder.eval())
+                                          if enable else None)
+        return self
 
     def connect(self, feats: torch.Tensor, mem_avg: torch.Tensor, sample: bool):
         """feats, mem_avg (B, N, C) → F^v (B, K, H), idx/valid (B, K), counts, mask, log_probs."""
