@@ -25,6 +25,23 @@ checked from the header before any pixel is decoded.
 
 A `SensorCodec` holds no mutable state, so one instance may be used from several threads
 (PIL releases the GIL while decoding and resizing).
+
+Cost (bench/decode.py, results in bench/results/decode.md): the exact path is bit-identical to
+"full decode → PIL bilinear resize → crop → /255 → Normalize"; most of its time is libjpeg's
+decode of the four views and PIL's resize, both outside the GIL. Two exact short cuts:
+
+* resize + crop is done as PIL does it internally, in two separable passes (horizontal, then
+  vertical on the 8-bit intermediate), with the columns outside the crop dropped between the
+  passes: the same coefficients on the same pixels, so the same bytes, for less vertical work;
+* the LiDAR checks and the ego filter work on the float32 bit patterns (|x| < b is
+  ``bits & 0x7fffffff < T`` for finite values) and copy the kept points once, as 16-byte rows.
+
+``SensorCodec(cfg, fast_jpeg=True)`` trades exactness for time: JPEG side views are decoded
+by libjpeg at a reduced DCT scale (``Image.draft``, 1/2 for 200×150 → 97×73), other views that
+are at least twice their resize target are box-reduced first (``Image.reduce``), and the
+bilinear resize computes only the crop. The centre view stays an exact native crop. It is
+off by default: the shipped model was trained on the exact path (see decode.md for the pixel
+difference).
 """
 from __future__ import annotations
 
@@ -142,8 +159,9 @@ def center_crop_box(width: int, height: int, crop: int) -> tuple[int, int, int, 
 class SensorCodec:
     """Validates and pre-processes one frame of sensor payloads for `LMDriveEncoder`."""
 
-    def __init__(self, cfg: VLDriveConfig):
+    def __init__(self, cfg: VLDriveConfig, fast_jpeg: bool = False):
         self.cfg = cfg
+        self.fast_jpeg = bool(fast_jpeg)
         sn, e = cfg.sensors, cfg.encoder
         self.front_wh = (int(sn.front_width), int(sn.front_height))
         self.side_wh = (int(sn.side_width), int(sn.side_height))
@@ -163,6 +181,7 @@ class SensorCodec:
                 raise ValueError(f"{name} crop {c} exceeds the {w}x{h} image it is cut from")
         self.ego_box = float(sn.ego_box)
         self.max_points = int(e.max_points)
+        self._ego_bits = _abs_threshold_bits(self.ego_box)
         # ToTensor + Normalize maps each uint8 value of a channel to one float32: a (3, 256)
         # table, computed with the same float32 operations as torchvision (x / 255 - m) / s.
         levels = np.arange(256, dtype=np.float32) / np.float32(255.0)
@@ -192,17 +211,25 @@ class SensorCodec:
         points = self._check_lidar(frame.lidar)
         # headers only: nothing below decodes pixels until every view has passed
         opened = {v: self._open_view(v, cameras[v]) for v in CAMERA_VIEWS}
+        if self.fast_jpeg:
+            # DCT-domain downscale of the side views (the front stays native: the centre
+            # view is a native crop of it)
+            for v in ("left", "right", "rear"):
+                if isinstance(opened[v], JpegImagePlugin.JpegImageFile):
+                    opened[v].draft("RGB", self.side_resize_wh)
         for v in CAMERA_VIEWS:
             self._load(v, opened[v])
 
         front = opened["front"]
-        out = {"rgb_front": np.asarray(front.resize(self.front_resize_wh,
-                                                    Image.Resampling.BILINEAR)
-                                       .crop(self.front_box))}
-        for v in ("left", "right", "rear"):
-            out[f"rgb_{v}"] = np.asarray(opened[v].resize(self.side_resize_wh,
-                                                          Image.Resampling.BILINEAR)
-                                         .crop(self.side_box))
+        if self.fast_jpeg:
+            out = {"rgb_front": self._fast_view(front, self.front_resize_wh, self.front_box)}
+            for v in ("left", "right", "rear"):
+                out[f"rgb_{v}"] = self._fast_view(opened[v], self.side_resize_wh,
+                                                  self.side_box)
+        else:
+            out = {"rgb_front": _resize_crop(front, self.front_resize_wh, self.front_box)}
+            for v in ("left", "right", "rear"):
+                out[f"rgb_{v}"] = _resize_crop(opened[v], self.side_resize_wh, self.side_box)
         out["rgb_center"] = np.asarray(front.crop(self.center_box))
         out["lidar"] = self._filter_lidar(points, seed)
         out["speed"] = speed
@@ -271,9 +298,8 @@ class SensorCodec:
             raise invalid("lidar", f"{n_bytes} bytes is not a multiple of 16 "
                                    "(float32 x, y, z, intensity)")
         pts = np.frombuffer(data, dtype="<f4").reshape(-1, 4)
-        finite = np.isfinite(pts)
-        if not finite.all():
-            bad = int(np.flatnonzero(~finite.all(axis=1))[0])
+        if not np.isfinite(pts).all():
+            bad = int(np.flatnonzero(~np.isfinite(pts).all(axis=1))[0])
             raise invalid("lidar", f"non-finite value in point {bad}")
         return pts
 
@@ -342,10 +368,71 @@ class SensorCodec:
         return torch.from_numpy(out)
 
     def _filter_lidar(self, pts: np.ndarray, seed: int) -> np.ndarray:
-        b = self.ego_box
-        ego = (np.abs(pts[:, 0]) < b) & (np.abs(pts[:, 1]) < b)
-        kept = pts[~ego]                                           # a fresh, writable copy
-        if kept.shape[0] > self.max_points:
+        """Ego points (|x| < ego_box and |y| < ego_box) removed, order kept; above max_points
+        the LMDrive shuffle-and-truncate. ``pts`` is finite (checked). A fresh, writable,
+        C-contiguous float32 array."""
+        n = pts.shape[0]
+        if n == 0:
+            return np.zeros((0, 4), np.float32)
+        pts = np.ascontiguousarray(pts, dtype="<f4")
+        # |v| < b  <=>  (bits(v) & 0x7fffffff) < T for finite v (non-negative float32 values
+        # order as their bit patterns); T reproduces numpy's `np.abs(pts) < b` exactly.
+        u = pts.view(np.uint32)
+        ax = np.bitwise_and(u[:, 0], np.uint32(0x7FFFFFFF))
+        ay = np.bitwise_and(u[:, 1], np.uint32(0x7FFFFFFF))
+        np.maximum(ax, ay, out=ax)
+        keep = ax >= self._ego_bits                 # not ego: |x| >= b or |y| >= b
+        rows = pts.view("V16").reshape(n)           # one 16-byte item per point
+        kept = rows[keep]                           # one copy of the kept points
+        m = kept.shape[0]
+        if m > self.max_points:
             rng = np.random.default_rng(int(seed) % (1 << 64))
-            kept = kept[rng.permutation(kept.shape[0])[:self.max_points]]
-        return np.ascontiguousarray(kept, dtype=np.float32)
+            kept = kept[rng.permutation(m)[:self.max_points]]
+        return kept.view(np.float32).reshape(-1, 4)
+
+    def _fast_view(self, im: Image.Image, wh: tuple[int, int],
+                   box: tuple[int, int, int, int]) -> np.ndarray:
+        """``fast_jpeg``: an integer box reduction (already done by libjpeg for drafted JPEGs)
+        to at least the resize target, then the bilinear resize of the crop region only."""
+        W, H = wh
+        f = min(im.width // W, im.height // H)
+        if f >= 2:
+            im = im.reduce(f)
+        sx, sy = im.width / W, im.height / H
+        l, t, r, b = box
+        return np.asarray(im.resize((r - l, b - t), Image.Resampling.BILINEAR,
+                                    box=(l * sx, t * sy, r * sx, b * sy)))
+
+
+def _abs_threshold_bits(b: float) -> np.uint32:
+    """The smallest float32 bit pattern (sign cleared) whose value v has ``not (v < b)`` as
+    numpy evaluates ``np.abs(float32 array) < b``: |v| < b <=> bits(|v|) < this."""
+    if not (np.zeros(1, np.float32) < b)[0]:
+        return np.uint32(0)                         # b <= 0 (or NaN): nothing is ego
+    if not (np.full(1, np.finfo(np.float32).max, np.float32) < b)[0]:
+        t = np.float32(min(b, float(np.finfo(np.float32).max)))
+        bits = int(np.frombuffer(t.tobytes(), np.uint32)[0])
+        cand = np.arange(max(bits - 2, 0), bits + 3, dtype=np.uint32)
+        below = cand.view(np.float32) < b
+        return np.uint32(cand[np.argmin(below)])    # first candidate not below b
+    return np.uint32(0x7F800000)                    # b beyond float32: every finite v is ego
+
+
+def _resize_crop(im: Image.Image, wh: tuple[int, int],
+                 box: tuple[int, int, int, int]) -> np.ndarray:
+    """``np.asarray(im.resize(wh, BILINEAR).crop(box))``, byte for byte, with less work.
+
+    PIL resamples in two separable passes, horizontal then vertical, through an 8-bit
+    intermediate; each pass's coefficients depend only on (input size, output size) of its
+    axis. Doing the passes as two resize calls gives the same bytes; dropping the columns
+    outside the crop between them leaves every kept output pixel's inputs untouched."""
+    W, H = wh
+    l, t, r, b = box
+    w0, h0 = im.size
+    bl = Image.Resampling.BILINEAR
+    if W != w0:
+        im = im.resize((W, h0), bl)                 # horizontal pass only
+    im = im.crop((l, 0, r, h0))                     # the crop's columns
+    if H != h0:
+        im = im.resize((r - l, H), bl)              # vertical pass only
+    return np.asarray(im.crop((0, t, r - l, b)))

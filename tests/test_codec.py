@@ -636,3 +636,124 @@ def test_batched_encoder_equals_each_frame_alone(tiny, tiny_cfg):
             alone = enc(SensorCodec.collate([f]))
             assert torch.allclose(batched[i:i + 1], alone, atol=1e-5, rtol=0), i
     assert torch.isfinite(batched).all()
+
+
+# --- the exact path is byte-for-byte the straightforward pipeline; the fast_jpeg option -------
+
+@pytest.fixture(scope="module")
+def mini_cfg():
+    return VLDriveConfig.from_name("vldrive-mini")     # the shipped model: 400x300 / 200x150
+
+
+def ref_crop_u8(data_or_arr, short, crop):
+    """Reference: PIL full decode (JPEG / PNG) or the raw array -> PIL bilinear resize of the
+    short side -> centre crop, as (H, W, 3) uint8 (no resize when ``short`` is None)."""
+    if isinstance(data_or_arr, (bytes, bytearray)):
+        im = Image.open(io.BytesIO(bytes(data_or_arr)))
+        im.load()
+    else:
+        im = Image.fromarray(data_or_arr)
+    if short is not None:
+        nw, nh = resized_size(im.width, im.height, short)
+        im = im.resize((nw, nh), Image.BILINEAR)
+    return np.asarray(im.crop(center_box_of(im, crop)))
+
+
+def center_box_of(im, crop):
+    top = int(round((im.height - crop) / 2.0))
+    left = int(round((im.width - crop) / 2.0))
+    return left, top, left + crop, top + crop
+
+
+def _ref_frame(cfg, payloads):
+    sn, e = cfg.sensors, cfg.encoder
+    want = {"rgb_front": ref_crop_u8(payloads["front"], sn.front_resize, e.front_size),
+            "rgb_center": ref_crop_u8(payloads["front"], None, e.side_size)}
+    for v in SIDES:
+        want[f"rgb_{v}"] = ref_crop_u8(payloads[v], sn.side_resize, e.side_size)
+    return want
+
+
+@pytest.mark.parametrize("which", ["tiny", "lm", "mini"])
+@pytest.mark.parametrize("maker", [noise_image, smooth_image])
+def test_exact_path_is_bit_identical_to_reference(which, maker, request):
+    cfg = request.getfixturevalue(f"{which}_cfg")
+    codec = SensorCodec(cfg)
+    for seed in range(3):
+        arrs = frame_arrays(cfg, maker=maker, seed=seed)
+        jpegs = {v: encode_jpeg(a, quality=90) for v, a in arrs.items()}
+        for cams, payloads in (({v: ImageInput(encoded=b) for v, b in jpegs.items()}, jpegs),
+                               (png_cams(arrs), arrs), (raw_cams(arrs), arrs)):
+            want = _ref_frame(cfg, payloads)
+            crops = codec.decode_crops(frame(cams), seed=0)
+            out = codec.decode(frame(cams), seed=0)
+            for k, w in want.items():
+                assert crops[k].dtype == np.uint8 and np.array_equal(crops[k], w), k
+                assert np.array_equal(out[k].numpy(), ref_normalise(w)), k   # bit-identical
+
+
+def _ref_filter(pts, b, max_points, seed):
+    ego = (np.abs(pts[:, 0]) < b) & (np.abs(pts[:, 1]) < b)
+    kept = pts[~ego]
+    if kept.shape[0] > max_points:
+        kept = kept[np.random.default_rng(seed).permutation(kept.shape[0])[:max_points]]
+    return kept
+
+
+@pytest.mark.parametrize("ego_box", [1.2, 1.3, 0.3, 2.0, 0.0])
+def test_lidar_filter_matches_reference_at_the_box_edge(tiny_cfg, ego_box):
+    cfg = tiny_cfg.replace(sensors=dataclasses.replace(tiny_cfg.sensors, ego_box=ego_box),
+                           encoder=dataclasses.replace(tiny_cfg.encoder, max_points=3000))
+    codec = SensorCodec(cfg)
+    rng = np.random.default_rng(1)
+    b32 = np.float32(abs(ego_box))
+    edge = np.array([np.nextafter(b32, np.float32(0)), b32, np.nextafter(b32, np.float32(9)),
+                     0.0, -0.0, np.float32(ego_box)], np.float32)
+    xy = np.concatenate([rng.choice(edge, (2000, 2)) * rng.choice([-1, 1], (2000, 2)),
+                         rng.uniform(-3, 3, (2000, 2))]).astype(np.float32)
+    pts = np.concatenate([xy, rng.uniform(-2, 2, (4000, 2)).astype(np.float32)], axis=1)
+    pts = pts[rng.permutation(len(pts))]
+    cams = raw_cams(frame_arrays(cfg))
+    for seed, cloud in ((0, pts), (3, pts[:2500]), (1, pts[:0])):
+        got = codec.decode_crops(frame(cams, cloud), seed=seed)["lidar"]
+        want = _ref_filter(cloud, cfg.sensors.ego_box, 3000, seed)
+        assert got.dtype == np.float32 and got.flags.c_contiguous and got.flags.writeable
+        assert got.shape == want.shape and np.array_equal(got, want)
+
+
+@pytest.mark.parametrize("which", ["tiny", "lm", "mini"])
+def test_fast_jpeg_is_close_and_centre_exact(which, request):
+    cfg = request.getfixturevalue(f"{which}_cfg")
+    exact, fast = SensorCodec(cfg), SensorCodec(cfg, fast_jpeg=True)
+    assert not exact.fast_jpeg and fast.fast_jpeg
+    arrs = frame_arrays(cfg, maker=smooth_image, seed=5)
+    pts = np.array([[5.0, 5.0, 0.0, 0.5], [0.1, 0.1, 0.0, 0.5]], np.float32)
+    for cams in (jpeg_cams(arrs, quality=90), png_cams(arrs), raw_cams(arrs)):
+        a = exact.decode(frame(cams, pts), seed=0)
+        b = fast.decode(frame(cams, pts), seed=0)
+        assert set(a) == set(b)
+        for k in a:
+            assert a[k].shape == b[k].shape and a[k].dtype == b[k].dtype, k
+        for k in ("lidar", "num_points", "velocity", "rgb_center"):
+            assert torch.equal(a[k], b[k]), k
+        for k in ("rgb_front", "rgb_left", "rgb_right", "rgb_rear"):
+            d = (a[k] - b[k]).abs()
+            assert d.mean().item() < 0.05 and d.max().item() < 0.6, k   # ~3 / ~35 levels
+
+
+def test_fast_jpeg_keeps_validation(lm_cfg, lm_good, monkeypatch):
+    fast = SensorCodec(lm_cfg, fast_jpeg=True)
+    cams, pts = lm_good
+    out = fast.decode(frame(cams, pts), seed=0)
+    assert out["rgb_front"].shape == (3, 224, 224) and out["rgb_rear"].shape == (3, 128, 128)
+    raises_invalid(lambda: fast.decode(frame(with_view(cams, "left", ImageInput(
+        encoded=b"definitely not an image")), pts), 0), UNDECODABLE, "cameras.left")
+    trunc = encode_jpeg(smooth_image(400, 300))
+    raises_invalid(lambda: fast.decode(frame(with_view(cams, "left", ImageInput(
+        encoded=trunc[:len(trunc) // 2])), pts), 0), UNDECODABLE, "cameras.left")
+    loads = []
+    monkeypatch.setattr(SensorCodec, "_load", staticmethod(lambda view, im: loads.append(view)))
+    bad = with_view(cams, "rear", ImageInput(encoded=encode_jpeg(smooth_image(64, 48))))
+    raises_invalid(lambda: fast.decode(frame(bad, pts), 0),
+                   "cameras.rear: expected 400x300 (width x height), got 64x48")
+    assert loads == []
