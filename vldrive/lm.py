@@ -1,18 +1,23 @@
 """Lite LLaMA with distance-decoupled instruction attention (DDIA).
 
-Two execution paths share the weights:
+Every path runs the same block loop (`LiteLM._blocks`: norm → q/k/v → attention → o_proj →
+residual → MLP); they differ only in the attention function handed to it:
 
-* `LiteLM.forward_full` — the reference / training path over a whole token sequence. It builds
-  the DDIA mask explicitly from per-token attributes (`TokenLayout`) and computes two score
-  matrices (with and without RoPE), picking the plain one for visual-query × text-key pairs.
-  With ``attention="causal"`` it is a plain LLaMA (checked against `transformers`).
-* `LiteLM.prefill_text` / `LiteLM.step_visual` — the serving path over a per-session KV cache
-  (`vldrive.kv_cache`). A visual query runs as ONE SDPA call: queries ``[q | R(q)]`` against keys
-  ``[k_text | 0]`` and ``[0 | R(k_vis)]`` with an explicit 1/sqrt(d) scale, so one softmax covers
-  plain-text and rotated-visual scores exactly as the paper's eq. (ddia-t).
+* `LiteLM.forward_full` — the reference / training path over a whole token sequence. The
+  reference builds the DDIA mask explicitly from per-token attributes (`TokenLayout`) and
+  computes two score matrices (with and without RoPE), picking the plain one for visual-query ×
+  text-key pairs; ``fused=True`` is the training variant (one SDPA per layer). With
+  ``attention="causal"`` it is a plain LLaMA (checked against `transformers`).
+* `LiteLM.prefill_text` — one text segment against the earlier text (SDPA with RoPE).
+* `LiteLM.step_visual` — the serving path: one new frame per session for a whole batch against
+  the sessions' caches (`vldrive.kv_cache.StepKV`), ONE SDPA call per layer for all sessions:
+  queries ``[q | R(q)]`` against keys ``[k_text | 0]`` and ``[0 | R(k_vis)]`` with an explicit
+  1/sqrt(d) scale, so one softmax covers plain-text and rotated-visual scores exactly as the
+  paper's eq. (ddia-t); a mask handles padding and causality within the new frame.
 
 Because text never attends to vision and vision is causal, the cached path equals the full path.
-No mutable state lives in these modules: caches are passed in and new K/V are returned.
+No mutable state lives in these modules: caches are passed in (the step writes only into its
+per-step `StepKV`).
 """
 from __future__ import annotations
 
@@ -147,6 +152,11 @@ class TokenLayout:
         return allowed, torch.zeros_like(allowed)
 
 
+def _heads(t: torch.Tensor, n: int, d: int) -> torch.Tensor:
+    """(..., L, n·d) → (..., n, L, d) (a view)."""
+    return t.unflatten(-1, (n, d)).transpose(-2, -3)
+
+
 class LiteLM(nn.Module):
     """LLaMA decoder stack (HF key names under `embed_tokens`, `layers.i`, `norm`)."""
 
@@ -156,6 +166,20 @@ class LiteLM(nn.Module):
         self.embed_tokens = nn.Embedding(cfg.vocab_size, cfg.hidden)
         self.layers = nn.ModuleList(Block(cfg) for _ in range(cfg.n_layers))
         self.norm = RMSNorm(cfg.hidden, cfg.norm_eps)
+
+    # ------------------------------------------------------------------ the one block loop
+    def _blocks(self, x: torch.Tensor, attend) -> torch.Tensor:
+        """Every path's layer loop: x (..., L, H) → (..., L, H), not final-normed.
+
+        attend(layer, q, k, v) gets the projections q (..., L, nh·d), k/v (..., L, nkv·d) of
+        the normed input and returns the attention output (..., L, nh·d); the paths differ
+        only in it (which keys, which mask, where RoPE applies, which K/V it keeps)."""
+        for li, blk in enumerate(self.layers):
+            a = blk.self_attn
+            h = blk.input_layernorm(x)
+            x = x + a.o_proj(attend(li, a.q_proj(h), a.k_proj(h), a.v_proj(h)))
+            x = x + blk.mlp(blk.post_attention_layernorm(x))
+        return x
 
     # ------------------------------------------------------------------ full (reference) path
     def forward_full(self, x: torch.Tensor, layout: TokenLayout, window: int | None = None,
@@ -170,17 +194,17 @@ class LiteLM(nn.Module):
         (3d wide; V zero-padded to 3d so the CPU flash kernel applies); equal to the
         reference up to float rounding, without the L×L float tensors in the autograd graph."""
         mode = attention or self.cfg.attention
-        if fused:
-            return self._forward_fused(x, layout, window, mode)
         allowed, plain = layout.causal_masks() if mode == "causal" else layout.ddia_masks(window)
         allowed, plain = allowed[:, None], plain[:, None]            # (B, 1, L, L)
         cos, sin = rope_cos_sin(layout.pos, self.cfg.head_dim, self.cfg.rope_theta, x.dtype)
         cos, sin = cos[:, None], sin[:, None]                         # (B, 1, L, d)
-        scale = 1.0 / math.sqrt(self.cfg.head_dim)
-        rep = self.cfg.n_heads // self.cfg.n_kv_heads
+        d, nh, nkv = self.cfg.head_dim, self.cfg.n_heads, self.cfg.n_kv_heads
+        scale = 1.0 / math.sqrt(d)
+        rep = nh // nkv
         B, L, _ = x.shape
-        for blk in self.layers:
-            q, k, v = blk.self_attn.qkv(blk.input_layernorm(x))     # (B, nh|nkv, L, d)
+
+        def reference(li, q, k, v):
+            q, k, v = _heads(q, nh, d), _heads(k, nkv, d), _heads(v, nkv, d)  # (B, nh|nkv, L, d)
             k, v = k.repeat_interleave(rep, dim=1), v.repeat_interleave(rep, dim=1)
             rq, rk = apply_rope(q, cos, sin), apply_rope(k, cos, sin)
             s_rope = (rq @ rk.transpose(-1, -2)).float() * scale      # (B, nh, L, L)
@@ -191,121 +215,125 @@ class LiteLM(nn.Module):
                 scores = torch.where(plain, s_plain, s_rope)
             scores = scores.masked_fill(~allowed, float("-inf"))
             att = torch.softmax(scores, dim=-1).to(v.dtype)
-            o = (att @ v).transpose(1, 2).reshape(B, L, -1)          # (B, L, nh·d)
-            x = x + blk.self_attn.o_proj(o)
-            x = x + blk.mlp(blk.post_attention_layernorm(x))
-        return self.norm(x)
+            return (att @ v).transpose(1, 2).reshape(B, L, -1)       # (B, L, nh·d)
 
-    def _forward_fused(self, x: torch.Tensor, layout: TokenLayout, window: int | None,
-                       mode: str) -> torch.Tensor:
-        allowed, _ = layout.causal_masks() if mode == "causal" else layout.ddia_masks(window)
-        allowed = allowed[:, None]                                    # (B, 1, L, L)
-        cos, sin = rope_cos_sin(layout.pos, self.cfg.head_dim, self.cfg.rope_theta, x.dtype)
-        cos, sin = cos[:, None], sin[:, None]                         # (B, 1, L, d)
-        d = self.cfg.head_dim
-        rep = self.cfg.n_heads // self.cfg.n_kv_heads
-        B, L, _ = x.shape
         txt = layout.is_text[:, None, :, None].to(x.dtype)            # (B, 1, L, 1)
         vis = 1.0 - txt
-        for blk in self.layers:
-            q, k, v = blk.self_attn.qkv(blk.input_layernorm(x))     # (B, nh|nkv, L, d)
+
+        def fused_sdpa(li, q, k, v):
+            q, k, v = _heads(q, nh, d), _heads(k, nkv, d), _heads(v, nkv, d)
             k, v = k.repeat_interleave(rep, dim=1), v.repeat_interleave(rep, dim=1)
             rq, rk = apply_rope(q, cos, sin), apply_rope(k, cos, sin)
             if mode == "causal":
                 qq, kk = rq, rk
             else:
                 # per query i: vis_i + txt_i = 1; per key j likewise (see the docstring)
-                qq = torch.cat([q * vis.to(q.dtype), rq, rq * txt.to(q.dtype)], -1)
-                kk = torch.cat([k * txt.to(k.dtype), rk * vis.to(k.dtype), rk * txt.to(k.dtype)],
-                               -1)                                    # (B, nh, L, 3d)
+                qq = torch.cat([q * vis, rq, rq * txt], -1)
+                kk = torch.cat([k * txt, rk * vis, rk * txt], -1)     # (B, nh, L, 3d)
             w = qq.shape[-1]
             vv = F.pad(v, (0, w - d)) if w != d else v
             o = F.scaled_dot_product_attention(qq, kk, vv, attn_mask=allowed,
-                                               scale=1.0 / math.sqrt(d))[..., :d]
-            x = x + blk.self_attn.o_proj(o.transpose(1, 2).reshape(B, L, -1))
-            x = x + blk.mlp(blk.post_attention_layernorm(x))
-        return self.norm(x)
+                                               scale=scale)[..., :d]
+            return o.transpose(1, 2).reshape(B, L, -1)
+
+        return self.norm(self._blocks(x, fused_sdpa if fused else reference))
 
     # ------------------------------------------------------------------ cached (serving) path
-    def prefill_text(self, ids: torch.Tensor, past_k: list[torch.Tensor],
-                     past_v: list[torch.Tensor]) -> tuple[list[torch.Tensor], list[torch.Tensor]]:
+    def prefill_text(self, ids: torch.Tensor, past_k, past_v):
         """Compute one new text segment's per-layer K/V against the earlier text.
 
-        ids (n,) token ids at text positions len(past)..len(past)+n-1.
-        past_k/v: per layer (nkv, Lt, d); K unrotated.
-        → new per-layer K (unrotated) and V, each (nkv, n, d).
+        ids (n,) token ids at text positions Lt..Lt+n-1.
+        past_k/v: indexable per layer (a list or a (n_layers, …) tensor) of (nkv, Lt, d); K
+        unrotated. → new per-layer K (unrotated) and V, each (nkv, n, d).
         A text query sees its own segment bidirectionally and all earlier text, with RoPE.
         """
-        d, theta = self.cfg.head_dim, self.cfg.rope_theta
-        dtype = self.embed_tokens.weight.dtype
+        d, nh, nkv = self.cfg.head_dim, self.cfg.n_heads, self.cfg.n_kv_heads
         x = self.embed_tokens(ids)                                   # (n, H)
         n = ids.shape[0]
-        lt = past_k[0].shape[1] if past_k else 0
+        lt = past_k[0].shape[1] if len(past_k) else 0
         pos_all = torch.arange(lt + n, device=ids.device)
-        cos, sin = rope_cos_sin(pos_all, d, theta, dtype)            # (Lt+n, d)
+        cos, sin = rope_cos_sin(pos_all, d, self.cfg.rope_theta, x.dtype)   # (Lt+n, d)
         new_k, new_v = [], []
-        for i, blk in enumerate(self.layers):
-            q, k, v = blk.self_attn.qkv(blk.input_layernorm(x))     # (nh, n, d), (nkv, n, d)
-            k_all = torch.cat([past_k[i], k], dim=1) if lt else k     # (nkv, Lt+n, d)
-            v_all = torch.cat([past_v[i], v], dim=1) if lt else v
+
+        def text_attention(li, q, k, v):
+            q, k, v = _heads(q, nh, d), _heads(k, nkv, d), _heads(v, nkv, d)  # (nh|nkv, n, d)
+            new_k.append(k)
+            new_v.append(v)
+            k_all = torch.cat([past_k[li], k], dim=1) if lt else k   # (nkv, Lt+n, d)
+            v_all = torch.cat([past_v[li], v], dim=1) if lt else v
             rq = apply_rope(q, cos[lt:], sin[lt:])
             rk = apply_rope(k_all, cos, sin)
             o = F.scaled_dot_product_attention(rq[None], rk[None], v_all[None],
                                                enable_gqa=True)[0]   # (nh, n, d)
-            x = x + blk.self_attn.o_proj(o.transpose(0, 1).reshape(n, -1))
-            x = x + blk.mlp(blk.post_attention_layernorm(x))
-            new_k.append(k)
-            new_v.append(v)
+            return o.transpose(0, 1).reshape(n, -1)
+
+        self._blocks(x, text_attention)
         return new_k, new_v
 
     def step_visual(self, x: torch.Tensor, lengths: list[int], start_pos: list[int],
-                    text_kv: list, vis_kv: list) -> tuple[torch.Tensor, list, list]:
+                    kv) -> torch.Tensor:
         """One new frame per session, batched over sessions with ragged token counts.
 
-        x (sum n_b, H): the sessions' new visual tokens, concatenated.
+        x (T = Σ n_b, H): the sessions' new visual tokens, concatenated.
         lengths: n_b per session; start_pos: visual RoPE position of each session's first token.
-        text_kv[b]: (list of per-layer K2 (nkv, Lt, 2d) = [k | 0], list of V2 = [v | 0])
-        vis_kv[b]:  (list of per-layer K2 (nkv, Lv, 2d) = [0 | R(k)], list of V2 = [v | 0])
-        → final-normed hidden (sum n_b, H), new K2 rows per session per layer, new V rows.
-        Dense layers run on all sessions' tokens at once; attention runs per session (its keys
-        are that session's cache), one SDPA call each.
+        kv: a `vldrive.kv_cache.StepKV` — per session its text K (unrotated) / V and cached
+        visual K (rotated) / V, padded; each layer writes the new frame's K (rotated) / V into
+        its rows [kv.new_at, kv.new_at + n_b), where the caller commits them from.
+        → final-normed hidden (T, H).
+
+        Dense layers run on all sessions' tokens at once; attention runs once per layer for the
+        whole batch: the queries, grouped per KV head as (B, nkv, rep·nmax, d) (GQA without
+        repeating K/V), score the text keys plainly (q·k) and the visual keys with RoPE
+        (R(q)·R(k)); the two blocks are concatenated, masked (padding; causal within the new
+        frame) and go through ONE softmax with scale 1/sqrt(d) — the paper's eq. (ddia-t).
         """
-        d, theta = self.cfg.head_dim, self.cfg.rope_theta
-        dtype = x.dtype
+        d, nh, nkv = self.cfg.head_dim, self.cfg.n_heads, self.cfg.n_kv_heads
+        rep = nh // nkv
+        B, T, dev = len(lengths), x.shape[0], x.device
+        nmax, lt, new_at, S = kv.nmax, kv.lt, kv.new_at, kv.S
+        R = rep * nmax
         scale = 1.0 / math.sqrt(d)
-        rope = []
-        for n, p in zip(lengths, start_pos):
-            pos = torch.arange(p, p + n, device=x.device)
-            rope.append(rope_cos_sin(pos, d, theta, dtype))           # (n, d) each
-        new_k = [[] for _ in lengths]
-        new_v = [[] for _ in lengths]
-        causal = [torch.ones(n, n, dtype=torch.bool, device=x.device).tril() for n in lengths]
-        for li, blk in enumerate(self.layers):
-            q, k, v = blk.self_attn.qkv(blk.input_layernorm(x))     # (nh, S, d), (nkv, S, d)
-            outs, off = [], 0
-            for b, n in enumerate(lengths):
-                qb, kb, vb = q[:, off:off + n], k[:, off:off + n], v[:, off:off + n]
-                cos, sin = rope[b]
-                rq, rk = apply_rope(qb, cos, sin), apply_rope(kb, cos, sin)
-                k2_new = torch.cat([torch.zeros_like(rk), rk], dim=-1)        # (nkv, n, 2d)
-                # V is stored zero-padded to 2d as well: equal q/k/v widths let SDPA use its
-                # fused CPU kernel (unequal widths fall back to the slow unfused path)
-                v2_new = torch.cat([vb, torch.zeros_like(vb)], dim=-1)        # (nkv, n, 2d)
-                tk, tv = text_kv[b][0][li], text_kv[b][1][li]
-                ck, cv = vis_kv[b][0][li], vis_kv[b][1][li]
-                keys = torch.cat([tk, ck, k2_new], dim=1)                     # (nkv, S_b, 2d)
-                vals = torch.cat([tv, cv, v2_new], dim=1)                     # (nkv, S_b, 2d)
-                q2 = torch.cat([qb, rq], dim=-1)                              # (nh, n, 2d)
-                prefix = tk.shape[1] + ck.shape[1]
-                mask = torch.cat([torch.ones(n, prefix, dtype=torch.bool, device=x.device),
-                                  causal[b]], dim=1)                          # (n, S_b)
-                o = F.scaled_dot_product_attention(q2[None], keys[None], vals[None],
-                                                   attn_mask=mask, scale=scale,
-                                                   enable_gqa=True)[0]       # (nh, n, 2d)
-                outs.append(o[..., :d].transpose(0, 1).reshape(n, -1))
-                new_k[b].append(k2_new)
-                new_v[b].append(v2_new)
-                off += n
-            x = x + blk.self_attn.o_proj(torch.cat(outs, dim=0))
-            x = x + blk.mlp(blk.post_attention_layernorm(x))
-        return self.norm(x), new_k, new_v
+        # per packed token: its session and index within its frame
+        lens = torch.tensor(lengths, device=dev)
+        sess = torch.repeat_interleave(torch.arange(B, device=dev), lens, output_size=T)
+        first = torch.cumsum(lens, 0) - lens
+        idx = torch.arange(T, device=dev) - first[sess]
+        pos = torch.tensor(start_pos, device=dev)[sess] + idx
+        cos, sin = rope_cos_sin(pos, d, self.cfg.rope_theta, x.dtype)
+        cos, sin = cos[:, None], sin[:, None]                         # (T, 1, d)
+        # query rows (token·nh + head) in the grouped layout [b, g, r, i]; padding repeats the
+        # session's first token (its rows are masked like any other and dropped at the end)
+        i_ = torch.arange(nmax, device=dev)
+        tok = first[:, None] + torch.minimum(i_[None], lens[:, None] - 1)          # (B, nmax)
+        head = torch.arange(nh, device=dev).view(nkv, rep)
+        q_rows = (tok[:, None, None, :] * nh + head[None, :, :, None]).reshape(-1)
+        # new rows in kv.layer(li) viewed as (2·B·nkv·S·2, d): K into the second half of key
+        # rows, V into the first half of value rows, for packed (token, kv head)
+        slot = ((sess[:, None] * nkv + torch.arange(nkv, device=dev)) * S
+                + new_at + idx[:, None]).reshape(-1)
+        new_rows = torch.cat([2 * slot + 1, 2 * (slot + B * nkv * S)])
+        # mask (B, 1, rep·nmax, S), additive: text rows < Lt_b, cached visual rows < Lv_b,
+        # new-frame rows causal (j ≤ i, so a padded query row still sees row 0)
+        j = torch.arange(S, device=dev)
+        t_len = torch.tensor(kv.text_len, device=dev)[:, None, None]
+        v_len = torch.tensor(kv.vis_len, device=dev)[:, None, None]
+        jj, ii = j[None, None, :], i_[None, :, None]
+        allowed = torch.where(jj < lt, jj < t_len,
+                              torch.where(jj < new_at, jj - lt < v_len, jj - new_at <= ii))
+        mask = torch.zeros(allowed.shape, dtype=x.dtype, device=dev)
+        mask = mask.masked_fill_(~allowed, float("-inf"))[:, None, None]       # (B,1,1,nmax,S)
+        mask = mask.expand(B, 1, rep, nmax, S).reshape(B, 1, R, S)
+
+        def ddia_visual(li, q, k, v):
+            q, k, v = q.view(T, nh, d), k.view(T, nkv, d), v.view(T, nkv, d)
+            rq, rk = apply_rope(q, cos, sin), apply_rope(k, cos, sin)
+            kv.put_new(li, new_rows, torch.cat([rk, v]))
+            layer = kv.layer(li)                                      # (2, B, nkv, S, 2d)
+            q2 = torch.cat([q, rq], -1).view(-1, 2 * d)               # (T·nh, 2d) [q | R(q)]
+            q2 = q2.index_select(0, q_rows).view(B, nkv, R, 2 * d)
+            o = F.scaled_dot_product_attention(q2, layer[0], layer[1], attn_mask=mask,
+                                               scale=scale)           # (B, nkv, R, 2d)
+            o = o.unflatten(2, (rep, nmax))[sess, :, :, idx, :d]      # (T, nkv, rep, d)
+            return o.reshape(T, nh * d)
+
+        return self.norm(self._blocks(x, ddia_visual))

@@ -107,7 +107,10 @@ class VLDrive(nn.Module):
             raise ValueError(f"frame_window: must be >= 1, got {w}")
         if s < 1:
             raise ValueError(f"lm_frame_stride: must be >= 1, got {s}")
-        return SessionState(self.cfg.lm.n_layers, self.cfg.mefa.memory_frames, w, s)
+        # the caches are sized for the worst case (every token of every frame kept)
+        return SessionState(self.cfg.lm.n_layers, self.cfg.mefa.memory_frames, w, s,
+                            text_capacity=self.cfg.lm.max_text_tokens,
+                            tokens_per_frame=self.cfg.encoder.n_tokens)
 
     def _check_text(self, state: SessionState, ids: list[int], field: str, base: int) -> None:
         limit = self.cfg.lm.max_text_tokens
@@ -124,9 +127,7 @@ class VLDrive(nn.Module):
         LMDrive clears its frame buffer); the memory bank is kept."""
         self._check_text(state, ids, "instruction", 0)
         k, v = self._prefill(ids, [], [])
-        from .kv_cache import TextKV
-        text = TextKV().appended(k, v, arrival=state.frames_seen)
-        state.text = text
+        state.text.write_segment(k, v, arrival=state.frames_seen, replace=True)
         state.text_ids = [list(ids)]
         state.vis.clear()
         state.frames_since_reset = 0
@@ -135,8 +136,8 @@ class VLDrive(nn.Module):
     def add_notice(self, state: SessionState, ids: list[int]) -> None:
         """A notice is a later text segment; frames from the next one on attend to it."""
         self._check_text(state, ids, "notice", state.text.length)
-        k, v = self._prefill(ids, state.text.raw_k(), state.text.raw_v())
-        state.text = state.text.appended(k, v, arrival=state.frames_seen)
+        k, v = self._prefill(ids, *state.text.past())
+        state.text.write_segment(k, v, arrival=state.frames_seen)
         state.text_ids = state.text_ids + [list(ids)]
 
     def _prefill(self, ids: list[int], past_k, past_v):
@@ -153,7 +154,8 @@ class VLDrive(nn.Module):
         """One new frame per session. feats (B, N, C) encoder features, B = len(states).
 
         Everything is computed before any state is touched, so an exception leaves every
-        session unchanged.
+        session unchanged: the LM writes the new frame's K/V into a per-step `StepKV`, and the
+        commit copies them into the sessions' ring buffers.
         """
         B = len(states)
         if feats.shape[0] != B:
@@ -168,18 +170,16 @@ class VLDrive(nn.Module):
             for b, s in enumerate(states)])                             # (B, N, C)
         fv, _, _, counts, _, _ = self.connect(feats, mem_avg, sample=False)
         x = torch.cat([fv[b, :n] for b, n in enumerate(counts)], dim=0)  # (Σn, H)
-        empty2 = fv.new_zeros(lm.n_kv_heads, 0, 2 * lm.head_dim)
-        text_kv, vis_kv = [], []
-        for s in states:
-            text_kv.append((s.text.k2, s.text.v) if s.text.k2 else
-                           ([empty2] * lm.n_layers, [empty2] * lm.n_layers))
-            ck, cv = s.vis.live()
-            vis_kv.append((ck, cv) if ck else ([empty2] * lm.n_layers, [empty2] * lm.n_layers))
-        h, new_k, new_v = self.lm.step_visual(x, counts, [s.vis.next_pos for s in states],
-                                              text_kv, vis_kv)
+        from .kv_cache import StepKV
+        for s, n in zip(states, counts):
+            s.vis.check_room(n)
+        kv = StepKV([s.text for s in states], [s.vis for s in states], counts, lm.n_layers,
+                    lm.n_kv_heads, lm.head_dim, x.dtype, x.device)
+        h = self.lm.step_visual(x, counts, [s.vis.next_pos for s in states], kv)
         last = torch.tensor(counts).cumsum(0) - 1
         wp, end = self.heads(h[last])                                   # (B, K, 2), (B, 2)
-        p_end = torch.softmax(end.float(), dim=-1)[:, 1]
+        p_end = torch.softmax(end.float(), dim=-1)[:, 1].tolist()
+        wp, end = wp.float(), end.float()
 
         # ---- commit: from here on nothing can fail halfway
         out = []
@@ -190,19 +190,18 @@ class VLDrive(nn.Module):
             committed = s.commits_next
             evicted = 0
             if committed:
-                s.vis.append(new_k[b], new_v[b])
                 # the next frame sees at most window−1 cached frames plus itself
-                evicted = s.vis.evict_to(s.frame_window - 1)
+                evicted = s.vis.commit(kv.new_rows(b))
             s.frames_seen += 1
             s.frames_since_reset += 1
-            fired = bool(p_end[b] > self.cfg.end_threshold)
+            fired = p_end[b] > self.cfg.end_threshold
             if fired and clear_on_end:
                 s.vis.clear()
-                s.text = s.text.truncated(1)       # notices go, the instruction stays
+                s.text.truncate(1)                 # notices go, the instruction stays
                 s.text_ids = s.text_ids[:1]
                 s.frames_since_reset = 0
-            out.append(StepResult(wp[b].float(), end[b].float(), float(p_end[b]), fired,
-                                  counts[b], committed, evicted))
+            out.append(StepResult(wp[b], end[b], p_end[b], fired, counts[b], committed,
+                                  evicted))
         return out
 
     # ------------------------------------------------------------------ training / reference

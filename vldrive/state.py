@@ -19,16 +19,21 @@ class SessionState:
     memory_frames: int                       # Z
     frame_window: int                        # LM frames visible to a query, incl. its own
     lm_frame_stride: int
+    text_capacity: int = 256                 # text tokens the text cache holds (max_text_tokens)
+    tokens_per_frame: int = 128              # most visual tokens one frame can add (encoder's N)
     memory: deque = field(default_factory=deque)        # previous ≤ Z encoder features (N, C)
-    text: TextKV = field(default_factory=TextKV)
+    text: TextKV | None = None
     vis: VisualKV | None = None
     text_ids: list[list[int]] = field(default_factory=list)   # token ids per text segment
     frames_seen: int = 0                      # sensor frames stepped in this session
     frames_since_reset: int = 0               # since the visual cache was last cleared
 
     def __post_init__(self):
+        if self.text is None:
+            self.text = TextKV(self.n_layers, self.text_capacity)
         if self.vis is None:
-            self.vis = VisualKV(self.n_layers)
+            # the newest frame is computed outside the cache: it holds window − 1 frames
+            self.vis = VisualKV(self.n_layers, self.frame_window - 1, self.tokens_per_frame)
 
     @property
     def commits_next(self) -> bool:
@@ -42,11 +47,9 @@ class SessionState:
     def clone(self) -> "SessionState":
         """Deep copy (tensors cloned) — used by tests and by callers wanting a snapshot."""
         s = SessionState(self.n_layers, self.memory_frames, self.frame_window,
-                         self.lm_frame_stride)
+                         self.lm_frame_stride, self.text_capacity, self.tokens_per_frame,
+                         text=self.text.clone(), vis=self.vis.clone())
         s.memory = deque(t.clone() for t in self.memory)
-        s.text = TextKV([k.clone() for k in self.text.k2], [v.clone() for v in self.text.v],
-                        list(self.text.segment_lengths), list(self.text.segment_arrivals))
-        s.vis = self.vis.clone()
         s.text_ids = [list(x) for x in self.text_ids]
         s.frames_seen, s.frames_since_reset = self.frames_seen, self.frames_since_reset
         return s
