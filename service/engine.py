@@ -16,6 +16,7 @@ carry a larger frame index either way.
 from __future__ import annotations
 
 import logging
+import os
 import threading
 import time
 from collections import deque
@@ -115,23 +116,28 @@ class Engine:
         self._queue: deque = deque()
         self._cond = threading.Condition()
         self._stop = False
-        self._inflight = 0
+        self._inflight = 0                   # jobs taken off the queue, not yet finished
         self.ready = threading.Event()
-        self._thread: threading.Thread | None = None
+        self._threads: list[threading.Thread] = []
+        self.worker_batches = [0] * settings.workers     # batches each worker has run
+        self._warm = threading.Barrier(settings.workers)
         self.max_text_tokens = model.cfg.lm.max_text_tokens
 
     # ------------------------------------------------------------------ lifecycle
     def start(self) -> "Engine":
-        self._thread = threading.Thread(target=self._run, name="vldrive-engine", daemon=True)
-        self._thread.start()
+        for i in range(self.settings.workers):
+            t = threading.Thread(target=self._run, args=(i,), name=f"vldrive-engine-{i}",
+                                 daemon=True)
+            t.start()
+            self._threads.append(t)
         return self
 
     def stop(self, timeout: float = 10.0) -> None:
         with self._cond:
             self._stop = True
             self._cond.notify_all()
-        if self._thread is not None:
-            self._thread.join(timeout)
+        for t in self._threads:
+            t.join(timeout)
 
     def drain(self, timeout: float) -> bool:
         """Refuse new sessions and new work; wait for queued and in-flight work to finish."""
@@ -276,16 +282,25 @@ class Engine:
         return fut
 
     # ------------------------------------------------------------------ worker
-    def _run(self) -> None:
+    def _run(self, worker: int = 0) -> None:
+        # Each worker thread sets its own intra-op thread count: every thread that runs a
+        # parallel torch op gets an OpenMP team of its own (see ServerSettings.workers).
         torch.set_num_threads(self.settings.resolved_threads())
         try:
             if self.settings.warmup:
                 self._warmup()
         except Exception:
             log.exception("warm-up failed")
-        self.ready.set()
-        log.info("engine ready: %s dtype=%s threads=%d max_batch=%d", self.model.cfg.name,
-                 self.model.dtype, torch.get_num_threads(), self.settings.max_batch)
+        try:
+            self._warm.wait(timeout=600)
+        except threading.BrokenBarrierError:
+            pass
+        if worker == 0:
+            self.ready.set()
+            log.info("engine ready: %s dtype=%s workers=%d threads=%d max_batch=%d "
+                     "OMP_WAIT_POLICY=%s", self.model.cfg.name, self.model.dtype,
+                     self.settings.workers, torch.get_num_threads(), self.settings.max_batch,
+                     os.environ.get("OMP_WAIT_POLICY", "(unset)"))
         while True:
             with self._cond:
                 while not self._queue and not self._stop:
@@ -294,6 +309,7 @@ class Engine:
                     return
                 first = self._queue.popleft()
                 self._inflight += 1
+            taken = 1
             try:
                 if isinstance(first, _TextJob):
                     self._run_text(first)
@@ -301,7 +317,8 @@ class Engine:
                 batch = [first]
                 end = time.monotonic() + self.settings.max_wait_ms / 1000.0
                 # waiting for more work only pays if another live session could still send
-                # a frame; a lone vehicle never waits for a batch to fill
+                # a frame; a lone vehicle never waits for a batch to fill. With several
+                # workers, sessions stepping on another worker cannot join this batch.
                 limit = min(self.settings.max_batch, max(1, len(self.store)))
                 with self._cond:
                     while len(batch) < limit:
@@ -310,16 +327,19 @@ class Engine:
                                 break             # keep queue order: text ops run next
                             batch.append(self._queue.popleft())
                             self._inflight += 1
+                            taken += 1
                             continue
                         left = end - time.monotonic()
-                        if left <= 0 or self._stop:
+                        if left <= 0 or self._stop or self._inflight >= len(self.store):
                             break
                         self._cond.wait(left)
                     self.metrics.queue_depth.set(len(self._queue))
+                self.worker_batches[worker] += 1
                 self._run_batch(batch)
             finally:
                 with self._cond:
-                    self._inflight = 0
+                    self._inflight -= taken
+                    self._cond.notify_all()
 
     def _warmup(self) -> None:
         with torch.inference_mode():

@@ -27,9 +27,12 @@ class ServerSettings:
     max_body_bytes: int = 32 * 1024 * 1024
     max_frame_window: int = 40           # per-session options are clamped to these limits
     max_lm_frame_stride: int = 8
-    # torch intra-op threads for the engine worker. The server owns the machine by default;
-    # when a simulator shares it, use 1 (two busy processes × 2 threads collapse on 2 cores).
-    threads: int = 0                     # 0 = all cores
+    # Engine workers: threads that each take a batch off the queue and run the model on it,
+    # concurrently (torch releases the GIL inside its ops). `threads` is each worker's torch
+    # intra-op thread count (0 = all cores ÷ workers). Small ops parallelise badly: on this
+    # model two 1-thread workers beat one 2-thread worker (bench/results/capacity.md).
+    workers: int = 1
+    threads: int = 0
     warmup: bool = True
     # the encoder's inference fast path (vldrive.fast_encoder: folded BN, cropped LiDAR
     # convs, sort-free pillars; equal to the eager encoder up to float rounding)
@@ -39,7 +42,9 @@ class ServerSettings:
     drain_timeout_s: float = 20.0
 
     def resolved_threads(self) -> int:
-        return self.threads if self.threads > 0 else (os.cpu_count() or 1)
+        if self.threads > 0:
+            return self.threads
+        return max(1, (os.cpu_count() or 1) // self.workers)
 
     @classmethod
     def from_env(cls, env=None, base: "ServerSettings | None" = None) -> "ServerSettings":
@@ -74,7 +79,7 @@ class ServerSettings:
     def validate(self) -> "ServerSettings":
         if self.dtype not in ("fp32", "bf16"):
             raise ValueError(f"dtype: must be fp32 or bf16, got {self.dtype!r}")
-        for name in ("max_sessions", "max_batch", "queue_size", "max_frame_window",
+        for name in ("workers", "max_sessions", "max_batch", "queue_size", "max_frame_window",
                      "max_lm_frame_stride", "max_body_bytes"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name}: must be >= 1, got {getattr(self, name)}")

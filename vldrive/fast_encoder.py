@@ -104,20 +104,27 @@ class FastPillars(nn.Module):
         B, P, _ = lidar.shape
         G, S = self.grid, self.grid + 1
         dev = lidar.device
-        pts = lidar.float()                                            # (B, P, 4)
+        pts = lidar.float().reshape(B * P, 4)                          # (B·P, 4)
         n = num_points.reshape(B, 1).to(dev)
-        x, y = pts[..., 0], pts[..., 1]
-        valid = torch.arange(P, device=dev)[None, :] < n               # (B, P) ragged rows
+        x, y = pts[:, 0], pts[:, 1]
+        valid = (torch.arange(P, device=dev)[None, :] < n).reshape(-1)  # (B·P,) ragged rows
         valid &= (x >= self.min_x) & (x < self.max_x) & (y >= self.min_y) & (y < self.max_y)
-        b_idx, p_idx = valid.nonzero(as_tuple=True)                     # (N,)
-        p = pts[b_idx, p_idx]                                           # (N, 4)
         mins = torch.tensor([self.min_x, self.min_y], dtype=torch.float32, device=dev)
-        ixy = ((p[:, :2] - mins) * self.ppm).long()                     # (N, 2) ∈ [0, G]
-        ix, iy = ixy[:, 0], ixy[:, 1]
+        ixy = ((pts[:, :2] - mins) * self.ppm).long()                   # (B·P, 2) ∈ [0, G] if valid
+        b_idx = torch.arange(B, device=dev).repeat_interleave(P)
         # dense cell id over (b, G - ix, iy): canvas row G-1-ix is cell row G-ix minus one, so
-        # the canvas is a slice of the grid; cell row 0 (ix = G) clamps onto canvas row 0
-        key = (b_idx * S + (G - ix)) * S + iy                           # (N,)
+        # the canvas is a slice of the grid; cell row 0 (ix = G) clamps onto canvas row 0.
+        # Points out of range get the id past the last cell and sort to the end.
         cells = B * S * S
+        key = torch.where(valid, (b_idx * S + (G - ixy[:, 0])) * S + ixy[:, 1], cells)
+        # points in cell order: every scatter / gather below then walks memory forwards (on
+        # random order the per-cell max alone cost ~6× more, in cache misses)
+        key, order = key.sort()
+        N = int(valid.sum())
+        key, order = key[:N], order[:N]
+        p = pts[order]                                                  # (N, 4)
+        ixy = ixy[order]
+        ix, iy = ixy[:, 0], ixy[:, 1]
         xyz = p[:, :3]
         count = torch.bincount(key, minlength=cells).to(torch.float32)  # (cells,)
         total = torch.zeros(cells, 3, dtype=torch.float32, device=dev).index_add_(0, key, xyz)
