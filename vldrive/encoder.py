@@ -468,9 +468,9 @@ class LMDriveEncoder(nn.Module):
 
     def _forward(self, x: Mapping[str, Tensor], capture: Optional[dict] = None,
                  backbones=None) -> Tensor:
-        """``backbones``: (camera, lidar) replacements for ``rgb_backbone`` and
-        ``lidar_backbone`` with the same inputs and outputs (vldrive.fast_encoder); the
-        transformer and the embeddings are always this module's."""
+        """``backbones``: (camera, lidar, decoder) replacements for ``rgb_backbone``,
+        ``lidar_backbone`` and ``decoder`` with the same inputs and outputs
+        (vldrive.fast_encoder); the embeddings are always this module's."""
         missing = [k for k in INPUT_KEYS if k not in x]
         if missing:
             raise ValueError(f"encoder input: missing key {missing[0]!r}")
@@ -480,7 +480,7 @@ class LMDriveEncoder(nn.Module):
         B = x["rgb_front"].shape[0]
         C = cfg.d_model
 
-        camera, lidar = backbones if backbones is not None else (None, None)
+        camera, lidar, decoder = backbones if backbones is not None else (None, None, None)
         memory_in = self._views(x, dtype, dev, capture, camera)        # (118, B, C)
         memory = self.encoder(memory_in)                               # (118, B, C)
 
@@ -499,7 +499,7 @@ class LMDriveEncoder(nn.Module):
         query_pos = torch.cat([bev_pos.flatten(1).T[:, None, :].expand(-1, B, -1),
                                self.query_pos_embed.permute(2, 0, 1).expand(-1, B, -1)],
                               dim=0)                                   # (n² + Q, B, C)
-        hs = self.decoder(tgt, memory, query_pos).permute(1, 0, 2)     # (B, n² + Q, C)
+        hs = (decoder or self.decoder)(tgt, memory, query_pos).permute(1, 0, 2)  # (B, n²+Q, C)
 
         grid = hs[:, :n * n].reshape(B, n, n, C).permute(0, 3, 1, 2)  # (B, C, n, n)
         pooled = F.adaptive_avg_pool2d(grid, cfg.bev_pool)             # (B, C, p, p)

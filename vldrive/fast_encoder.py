@@ -195,6 +195,51 @@ class FastLidar(nn.Module):
         return self.reduce_size(feat)                                   # (B, C, R-2c, R-2c)
 
 
+def _heads(x: Tensor, h: int) -> Tensor:
+    B, L, C = x.shape
+    return x.view(B, L, h, C // h).transpose(1, 2)                      # (B, h, L, d)
+
+
+def _merge(x: Tensor) -> Tensor:
+    B, h, L, d = x.shape
+    return x.transpose(1, 2).reshape(B, L, h * d)                       # (B, L, C)
+
+
+class FastDecoder(nn.Module):
+    """The DETR decoder (`TransformerDecoder`, eval mode) batch-first, over the same weights.
+
+    ``nn.MultiheadAttention`` works sequence-first and re-lays out q, k and v for every call;
+    here the activations stay (B, L, C) throughout, the self-attention's q and k projections
+    run as one GEMM and the memory's k and v as another, and attention is one SDPA call."""
+
+    def __init__(self, src):
+        super().__init__()
+        self.layers = src.layers
+        self.norm = src.norm
+
+    def forward(self, tgt: Tensor, memory: Tensor, query_pos: Tensor) -> Tensor:
+        # (Q, B, C), (L, B, C), (Q, B, C) → (Q, B, C), as the eager decoder
+        x = tgt.transpose(0, 1)                                         # (B, Q, C)
+        pos = query_pos.transpose(0, 1)
+        mem = memory.transpose(0, 1)                                    # (B, L, C)
+        C = x.shape[-1]
+        for lyr in self.layers:
+            sa, ca = lyr.self_attn, lyr.multihead_attn
+            h = sa.num_heads
+            w, b = sa.in_proj_weight, sa.in_proj_bias
+            q, k = F.linear(x + pos, w[:2 * C], b[:2 * C]).split(C, dim=-1)
+            v = F.linear(x, w[2 * C:], b[2 * C:])
+            a = F.scaled_dot_product_attention(_heads(q, h), _heads(k, h), _heads(v, h))
+            x = lyr.norm1(x + F.linear(_merge(a), sa.out_proj.weight, sa.out_proj.bias))
+            w, b = ca.in_proj_weight, ca.in_proj_bias
+            q = F.linear(x + pos, w[:C], b[:C])
+            k, v = F.linear(mem, w[C:], b[C:]).split(C, dim=-1)
+            a = F.scaled_dot_product_attention(_heads(q, h), _heads(k, h), _heads(v, h))
+            x = lyr.norm2(x + F.linear(_merge(a), ca.out_proj.weight, ca.out_proj.bias))
+            x = lyr.norm3(x + lyr.linear2(F.gelu(lyr.linear1(x))))
+        return self.norm(x).transpose(0, 1)                             # (Q, B, C)
+
+
 class FastEncoder(nn.Module):
     """``forward(x)`` = ``LMDriveEncoder.forward(x)`` (eval mode), faster."""
 
@@ -205,11 +250,12 @@ class FastEncoder(nn.Module):
         self.src = enc                        # shares the transformer and embedding weights
         self.backbone = _folded_resnet(enc.rgb_backbone)
         self.lidar = FastLidar(enc.lidar_backbone)
+        self.decoder = FastDecoder(enc.decoder)
 
     def forward(self, x) -> Tensor:
         enc = self.src
         # the eager encoder's forward with the two backbones swapped for the fast ones
-        return enc._forward(x, backbones=(self._camera, self.lidar))
+        return enc._forward(x, backbones=(self._camera, self.lidar, self.decoder))
 
     def _camera(self, imgs: Tensor) -> Tensor:
         return self.backbone(imgs.contiguous(memory_format=torch.channels_last))
