@@ -287,9 +287,10 @@ def machine_peaks() -> dict:
 
 
 def gflop_per_frame(checkpoint: str, dtype: str) -> dict:
-    """The shipped model's GFLOP per frame: the EAGER encoder (what the model computes, not
-    what the fast path skips) + one step at a full window (torch's flop counter: matmuls,
-    convolutions, attention)."""
+    """The shipped model's GFLOP per frame (torch's flop counter: matmuls, convolutions,
+    attention): the eager encoder (what the model defines) and the fast encoder (what the
+    server computes: it skips the LiDAR cells the crop throws away), + one step at a full
+    window. The share of the machine's peak is taken on what is computed."""
     import torch
     from model_step import count_flops
     from vldrive.checkpoint import load_checkpoint
@@ -300,12 +301,15 @@ def gflop_per_frame(checkpoint: str, dtype: str) -> dict:
     with torch.inference_mode():
         model.set_instruction(st, tok.encode("Turn left at the next intersection."))
         f = model.encode(x)
-        enc, _ = count_flops(lambda: model.encode(x))
+        eager, _ = count_flops(lambda: model.encode(x))
+        model.use_fast_encoder()
+        fast, _ = count_flops(lambda: model.encode(x))
         for _ in range(2 * model.cfg.frame_window):              # fill the window
             model.step([st], f)
         step, _ = count_flops(lambda: model.step([st.clone()], f))
-    return {"encoder_gflop": enc / 1e9, "step_gflop": step / 1e9,
-            "frame_gflop": (enc + step) / 1e9}
+    return {"encoder_gflop": eager / 1e9, "fast_encoder_gflop": fast / 1e9,
+            "step_gflop": step / 1e9, "model_gflop": (eager + step) / 1e9,
+            "frame_gflop": (fast + step) / 1e9}
 
 
 def paper_preset_latency(preset: str, dtype: str, batches=(1, 8), reps: int = 3) -> dict:
@@ -342,7 +346,7 @@ def paper_preset_latency(preset: str, dtype: str, batches=(1, 8), reps: int = 3)
                             "frame_ms": 1e3 * (e + s) / B, "fps": B / (e + s)}
         enc, f1 = count_flops(lambda: model.encode(x1))
         step, _ = count_flops(lambda: model.step([states[0].clone()], f1))
-        out["gflop"] = {"encoder_gflop": enc / 1e9, "step_gflop": step / 1e9,
+        out["gflop"] = {"fast_encoder_gflop": enc / 1e9, "step_gflop": step / 1e9,
                         "frame_gflop": (enc + step) / 1e9}
     del model
     return out
@@ -366,12 +370,18 @@ def markdown(res: dict) -> str:
           f"{m['points']} LiDAR points; latency from each frame's due time",
           f"- capacity = largest N with p99 ≤ {P99_LIMIT_MS:.0f} ms and ≥ "
           f"{100 * MIN_ANSWERED:.0f}% answered (unanswered frames count as infinitely late)",
+          "- GFLOP / frame (torch's flop counter; matmuls, convolutions, attention): the shipped "
+          f"model {res['gflop']['fp32']['model_gflop']:.3f} (encoder "
+          f"{res['gflop']['fp32']['encoder_gflop']:.3f} + step {res['gflop']['fp32']['step_gflop']:.3f} at "
+          "a full window); the server's fast encoder computes "
+          f"{res['gflop']['fp32']['fast_encoder_gflop']:.3f} of the encoder's (it skips cells the BEV "
+          "crop drops): shares of the peak below are of what is computed",
           f"- machine peak (2048³ matmul, {m['cores']} threads): fp32 "
           f"{res['peaks']['fp32_gflops']:.0f} GFLOP/s, bf16 {res['peaks']['bf16_gflops']:.0f} GFLOP/s",
           ""]
     L += ["## Capacity", "",
           "| config | server flags | capacity (vehicles) | answered frames/s at capacity | "
-          "GFLOP / frame | achieved GFLOP/s | share of bf16 peak | share of fp32 peak |",
+          "GFLOP / frame computed | achieved GFLOP/s | share of bf16 peak | share of fp32 peak |",
           "|---|---|---:|---:|---:|---:|---:|---:|"]
     for r in res["servers"]:
         cap = r["capacity"]
@@ -420,6 +430,20 @@ CONFIGS = {
     "bf16-max-batch-1": lambda: ServerConfig("bf16-max-batch-1",
                                              ["--dtype", "bf16", "--max-batch", "1"]),
     "fp32-eager": lambda: ServerConfig("fp32-eager", ["--dtype", "fp32", "--no-fast-encoder"]),
+    # thread layouts (the default is whatever `vldrive serve` picks; these pin one each)
+    "fp32-w1t2-passive": lambda: ServerConfig("fp32-w1t2-passive",
+                                              ["--dtype", "fp32", "--workers", "1", "--threads", "2"],
+                                              {"OMP_WAIT_POLICY": "PASSIVE"}),
+    "fp32-w1t2-active": lambda: ServerConfig("fp32-w1t2-active",
+                                             ["--dtype", "fp32", "--workers", "1", "--threads", "2"],
+                                             {"OMP_WAIT_POLICY": "ACTIVE"}),
+    "fp32-w2t1": lambda: ServerConfig("fp32-w2t1",
+                                      ["--dtype", "fp32", "--workers", "2", "--threads", "1"]),
+    "bf16-w1t2-passive": lambda: ServerConfig("bf16-w1t2-passive",
+                                              ["--dtype", "bf16", "--workers", "1", "--threads", "2"],
+                                              {"OMP_WAIT_POLICY": "PASSIVE"}),
+    "bf16-w2t1": lambda: ServerConfig("bf16-w2t1",
+                                      ["--dtype", "bf16", "--workers", "2", "--threads", "1"]),
     "tinyllama-bf16": lambda: ServerConfig(
         "tinyllama-bf16", ["--checkpoint", "none", "--preset", "vldrive-tinyllama",
                            "--dtype", "bf16"]),
@@ -460,6 +484,7 @@ def main(argv=None) -> int:
     from vldrive.config import default_checkpoint
     ckpt = default_checkpoint()
     gf = {dt: gflop_per_frame(ckpt, dt) for dt in ("fp32", "bf16")}
+    res["gflop"] = gf
     log(f"  GFLOP/frame: {gf['fp32']}")
     res["paper"] = []
     for preset in [x for x in a.paper.split(",") if x]:

@@ -26,8 +26,6 @@ they stay as they are.
 """
 from __future__ import annotations
 
-import copy
-
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
@@ -64,23 +62,105 @@ def _fold_linear_bn(lin: nn.Linear, bn: nn.BatchNorm1d) -> nn.Linear:
     return out
 
 
-def _folded_resnet(src: ResNetD) -> ResNetD:
-    """A copy of the ResNet-d with every BatchNorm folded into the conv before it."""
-    r = copy.deepcopy(src)
-    stem = r.conv1
-    r.conv1 = nn.Sequential(fold_conv_bn(stem[0], stem[1]), nn.ReLU(inplace=True),
-                            fold_conv_bn(stem[3], stem[4]), nn.ReLU(inplace=True),
-                            fold_conv_bn(stem[6], r.bn1))
-    r.bn1 = nn.Identity()
-    for i in range(1, 5):
-        for blk in getattr(r, f"layer{i}"):
-            blk.conv1, blk.bn1 = fold_conv_bn(blk.conv1, blk.bn1), nn.Identity()
-            blk.conv2, blk.bn2 = fold_conv_bn(blk.conv2, blk.bn2), nn.Identity()
-            blk.conv3, blk.bn3 = fold_conv_bn(blk.conv3, blk.bn3), nn.Identity()
-            if blk.downsample is not None:
-                pool, conv, bn = blk.downsample
-                blk.downsample = nn.Sequential(pool, fold_conv_bn(conv, bn))
-    return r.to(memory_format=torch.channels_last)
+# oneDNN's fused convolution (the op inductor's freezing pass emits): a weight reordered once
+# into oneDNN's blocked layout, the ReLU and the residual sum fused into the convolution
+_MKLDNN = (torch.backends.mkldnn.is_available()
+           and hasattr(torch.ops.mkldnn, "_convolution_pointwise")
+           and hasattr(torch._C._nn, "mkldnn_reorder_conv2d_weight"))
+
+
+class PackedConv(nn.Module):
+    """``conv`` (zero padding, any bias) then optionally ``+ residual`` then optionally ReLU,
+    as ONE oneDNN call on channels_last activations, the weight packed once per input shape.
+
+    Without packing, oneDNN reorders the weight on every call: for the 128→512 3×3 conv of a
+    4×4 map that reorder was 70% of the call (bf16, batch 1). Falls back to plain torch ops
+    where the oneDNN ops are absent."""
+
+    def __init__(self, conv: nn.Conv2d, relu: bool = False):
+        super().__init__()
+        if conv.padding_mode != "zeros" or isinstance(conv.padding, str):
+            raise ValueError("encoder: packed convolutions need explicit zero padding")
+        self.weight = conv.weight.detach().clone()
+        self.bias = None if conv.bias is None else conv.bias.detach().clone()
+        self.padding, self.stride = list(conv.padding), list(conv.stride)
+        self.dilation, self.groups = list(conv.dilation), conv.groups
+        self.relu = relu
+        self._packed: dict = {}            # input (C, H, W) → packed weight
+
+    def _packed_weight(self, x: Tensor) -> Tensor:
+        key = tuple(x.shape[1:])
+        w = self._packed.get(key)
+        if w is None:            # a race between workers only packs twice: same result
+            w = torch._C._nn.mkldnn_reorder_conv2d_weight(
+                self.weight.to_mkldnn(), self.padding, self.stride, self.dilation,
+                self.groups, [1, *x.shape[1:]])
+            self._packed[key] = w
+        return w
+
+    def forward(self, x: Tensor, residual: Tensor | None = None) -> Tensor:
+        x = x.contiguous(memory_format=torch.channels_last)
+        if not _MKLDNN:
+            y = F.conv2d(x, self.weight, self.bias, self.stride, self.padding, self.dilation,
+                         self.groups)
+            y = y if residual is None else y + residual
+            return F.relu(y) if self.relu else y
+        args = (self.padding, self.stride, self.dilation, self.groups)
+        if residual is None:
+            return torch.ops.mkldnn._convolution_pointwise(
+                x, self._packed_weight(x), self.bias, *args, "relu" if self.relu else "none",
+                [], "")
+        residual = residual.contiguous(memory_format=torch.channels_last)
+        return torch.ops.mkldnn._convolution_pointwise.binary(
+            x, residual, self._packed_weight(x), self.bias, *args, "add", 1.0,
+            "relu" if self.relu else None, [], "")
+
+
+class FastResNet(nn.Module):
+    """The ResNet-d with every BatchNorm folded into the conv before it, each conv packed,
+    ReLUs and the residual sums fused into the convolutions (channels_last throughout)."""
+
+    def __init__(self, src: ResNetD):
+        super().__init__()
+        stem = src.conv1
+        self.stem = nn.ModuleList([PackedConv(fold_conv_bn(stem[0], stem[1]), relu=True),
+                                   PackedConv(fold_conv_bn(stem[3], stem[4]), relu=True),
+                                   PackedConv(fold_conv_bn(stem[6], src.bn1), relu=True)])
+        self.maxpool = src.maxpool
+        self.blocks = nn.ModuleList()
+        for i in range(1, 5):
+            for blk in getattr(src, f"layer{i}"):
+                b = nn.Module()
+                b.conv1 = PackedConv(fold_conv_bn(blk.conv1, blk.bn1), relu=True)
+                b.conv2 = PackedConv(fold_conv_bn(blk.conv2, blk.bn2), relu=True)
+                # relu(bn3(conv3(y)) + shortcut): the sum and the ReLU fused into conv3
+                b.conv3 = PackedConv(fold_conv_bn(blk.conv3, blk.bn3), relu=True)
+                b.pool, b.down = None, None
+                if blk.downsample is not None:
+                    pool, conv, bn = blk.downsample
+                    b.pool, b.down = pool, PackedConv(fold_conv_bn(conv, bn))
+                self.blocks.append(b)
+
+    def forward(self, x: Tensor) -> Tensor:                             # (N, 3, H, W)
+        x = x.contiguous(memory_format=torch.channels_last)
+        for conv in self.stem:
+            x = conv(x)
+        x = self.maxpool(x)                                             # (N, 2w, H/4, W/4)
+        for b in self.blocks:
+            shortcut = x if b.down is None else b.down(b.pool(x))
+            x = b.conv3(b.conv2(b.conv1(x)), residual=shortcut)
+        return x                                                        # (N, 32b, H/32, W/32)
+
+
+def _packed_conv_relu_bn(seq: nn.Sequential) -> nn.Sequential:
+    """[Conv, ReLU, BN] × n (the LiDAR stack) → [PackedConv(+ReLU), BN] × n."""
+    mods = list(seq)
+    out = []
+    for i in range(0, len(mods), 3):
+        conv, relu, bn = mods[i:i + 3]
+        assert isinstance(conv, nn.Conv2d) and isinstance(relu, nn.ReLU)
+        out += [PackedConv(conv, relu=True), bn]
+    return nn.Sequential(*out)
 
 
 class FastPillars(nn.Module):
@@ -160,17 +240,19 @@ class FastLidar(nn.Module):
         super().__init__()
         self.pillars = FastPillars(src.point_pillar_net)
         bb = src.backbone
-        self.conv1, self.conv2, self.conv3 = bb.conv1, bb.conv2, bb.conv3
+        self.conv1, self.conv2, self.conv3 = (_packed_conv_relu_bn(c)
+                                              for c in (bb.conv1, bb.conv2, bb.conv3))
         self.upconv1, self.upconv2, self.upconv3 = bb.upconv1, bb.upconv2, bb.upconv3
         out_conv = bb.output[0]
         # the output conv runs unpadded on a window that carries its own halo
-        self.out_conv = nn.Conv2d(out_conv.in_channels, out_conv.out_channels, 3, padding=0,
-                                  bias=False, device=out_conv.weight.device,
-                                  dtype=out_conv.weight.dtype)
+        unpadded = nn.Conv2d(out_conv.in_channels, out_conv.out_channels, 3, padding=0,
+                             bias=False, device=out_conv.weight.device,
+                             dtype=out_conv.weight.dtype)
         with torch.no_grad():
-            self.out_conv.weight.copy_(out_conv.weight)
-        self.out_rest = nn.Sequential(*list(bb.output)[1:])             # ReLU, BN
-        self.reduce_size = src.reduce_size
+            unpadded.weight.copy_(out_conv.weight)
+        self.out_conv = PackedConv(unpadded, relu=True)
+        self.out_bn = bb.output[2]
+        self.reduce_size = PackedConv(src.reduce_size)
         self.crop = src.crop
 
     def forward(self, lidar: Tensor, num_points: Tensor, dtype: torch.dtype) -> Tensor:
@@ -191,7 +273,7 @@ class FastLidar(nn.Module):
                         self.upconv3(x3)[:, :, a:b, a:b]], dim=1)       # (B, 3·up, w, w)
         if any(pad):
             up = F.pad(up, pad)
-        feat = self.out_rest(self.out_conv(up))                         # (B, 192, 2(R-2c), ·)
+        feat = self.out_bn(self.out_conv(up))                           # (B, 192, 2(R-2c), ·)
         return self.reduce_size(feat)                                   # (B, C, R-2c, R-2c)
 
 
@@ -248,7 +330,7 @@ class FastEncoder(nn.Module):
         if enc.training:
             raise ValueError("encoder: the fast path is for inference; call .eval() first")
         self.src = enc                        # shares the transformer and embedding weights
-        self.backbone = _folded_resnet(enc.rgb_backbone)
+        self.backbone = FastResNet(enc.rgb_backbone)
         self.lidar = FastLidar(enc.lidar_backbone)
         self.decoder = FastDecoder(enc.decoder)
 
@@ -258,7 +340,7 @@ class FastEncoder(nn.Module):
         return enc._forward(x, backbones=(self._camera, self.lidar, self.decoder))
 
     def _camera(self, imgs: Tensor) -> Tensor:
-        return self.backbone(imgs.contiguous(memory_format=torch.channels_last))
+        return self.backbone(imgs)
 
 
 def build_fast_encoder(enc: LMDriveEncoder) -> FastEncoder:
