@@ -5,6 +5,7 @@ import numpy as np
 import pytest
 import torch
 
+from vldrive import pillars_kernel
 from vldrive.config import EncoderConfig, VLDriveConfig
 from vldrive.encoder import LMDriveEncoder
 from vldrive.fast_encoder import FastPillars, build_fast_encoder, fold_conv_bn
@@ -51,15 +52,19 @@ def _boundary_lidar(cfg: EncoderConfig, B: int, P: int, g: torch.Generator) -> d
     return x
 
 
+@pytest.mark.parametrize("impl", ["torch", "kernel"])
 @pytest.mark.parametrize("x_range,y_range", [((-25.0, 35.0), (-30.0, 30.0)),
                                               ((-30.0, 30.0), (-25.0, 35.0))])
-def test_pillars_exact_including_clamped_edges(x_range, y_range):
+def test_pillars_exact_including_clamped_edges(x_range, y_range, impl):
+    if impl == "kernel" and not pillars_kernel.AVAILABLE:
+        pytest.skip("numba is not installed")
     cfg = VLDriveConfig.from_name("vldrive-tiny").encoder
     cfg = EncoderConfig(**{**cfg.__dict__, "lidar_x_range": x_range, "lidar_y_range": y_range})
     enc = _encoder(cfg)
     x = _boundary_lidar(cfg, 3, 3000, torch.Generator().manual_seed(1))
     ref_net = enc.lidar_backbone.point_pillar_net
     fast = FastPillars(ref_net).eval()
+    fast.use_kernel = impl == "kernel"
     with torch.inference_mode():
         ref = ref_net(x["lidar"], x["num_points"], torch.float32)
         out = fast(x["lidar"], x["num_points"], torch.float32)

@@ -26,10 +26,12 @@ they stay as they are.
 """
 from __future__ import annotations
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from . import pillars_kernel
 from .encoder import LMDriveEncoder, LidarModel, PointPillarNet, ResNetD
 
 __all__ = ["FastEncoder", "build_fast_encoder", "fold_conv_bn"]
@@ -179,8 +181,36 @@ class FastPillars(nn.Module):
         net = src.point_net.net
         self.lin1 = _fold_linear_bn(net[0], net[1])
         self.lin2 = _fold_linear_bn(net[3], net[4])
+        # the compiled bucketing / scatter (vldrive.pillars_kernel) where numba is installed
+        self.use_kernel = pillars_kernel.AVAILABLE
+        self._lo = np.array([self.min_x, self.max_x, self.min_y, self.max_y], np.float32)
 
     def forward(self, lidar: Tensor, num_points: Tensor, dtype: torch.dtype) -> Tensor:
+        if self.use_kernel and lidar.device.type == "cpu":
+            return self._forward_kernel(lidar, num_points, dtype)
+        return self._forward_torch(lidar, num_points, dtype)
+
+    def _forward_kernel(self, lidar: Tensor, num_points: Tensor, dtype: torch.dtype) -> Tensor:
+        B, P, _ = lidar.shape
+        G, S = self.grid, self.grid + 1
+        pts = lidar.detach().float().contiguous().numpy()              # (B, P, 4)
+        # (a bf16 PointNet's canvas holds bf16 values either way)
+        counts = num_points.reshape(B).to(torch.int64).clamp(0, P).numpy()
+        feats = np.empty((B * P, 9), np.float32)
+        cells = np.empty(B * P, np.int64)
+        offsets = np.empty(B + 1, np.int64)
+        N = pillars_kernel.decorate(pts, counts, self._lo, np.float32(self.ppm), G, feats,
+                                    cells, offsets)
+        x = torch.from_numpy(feats[:N]).to(dtype)                        # (N, 9)
+        f = F.relu(self.lin2(F.relu(self.lin1(x))))                      # (N, C) ≥ 0
+        C = f.shape[1]
+        # numba has no bf16: a bf16 PointNet's outputs are maxed in fp32 (exact: a max)
+        f32 = f.detach().float()
+        out = torch.zeros(B, G, G, C)                                    # (B, G, G, C)
+        pillars_kernel.scatter(f32.numpy(), cells[:N], offsets, G, out.numpy())
+        return out.to(dtype).permute(0, 3, 1, 2)                         # (B, C, G, G) NHWC
+
+    def _forward_torch(self, lidar: Tensor, num_points: Tensor, dtype: torch.dtype) -> Tensor:
         B, P, _ = lidar.shape
         G, S = self.grid, self.grid + 1
         dev = lidar.device
