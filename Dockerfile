@@ -63,21 +63,21 @@ FROM ${PYTHON_IMAGE} AS runtime
 LABEL org.opencontainers.image.title="vldrive" \
       org.opencontainers.image.description="VLDrive policy server (REST + gRPC), CPU build"
 
-# Threads are set on purpose, not left to torch's default. Inside a container os.cpu_count()
-# reports the host's cores, not the container's CPU quota, so torch would start one worker per
-# host core and oversubscribe the quota. And even at the right count, torch on 2 threads
-# collapses on the model's small ops as soon as another busy process (a simulator, the load
-# tester) shares the cores. Set these to the CPUs the container really gets, and give
-# co-located processes 1 thread each (docker-compose.yml does this for `loadtest`).
+# Workers and threads are set on purpose, not left to the defaults. Inside a container
+# os.cpu_count() reports the host's cores, not the container's CPU quota, so the server would
+# start one engine worker per host core and oversubscribe the quota. Set VLDRIVE_WORKERS to
+# the CPUs the container really gets; each worker runs torch on 1 thread (the model's ops are
+# too small to split across cores: bench/results/capacity.md).
 # OMP_WAIT_POLICY=PASSIVE: idle OpenMP workers sleep instead of spinning; measured here, a
 # spinning 2-thread server next to one busy process went from ~50 ms to ~2.5 s per step.
 ENV PATH=/opt/venv/bin:$PATH \
     PYTHONUNBUFFERED=1 \
     PYTHONDONTWRITEBYTECODE=1 \
     OMP_WAIT_POLICY=PASSIVE \
-    OMP_NUM_THREADS=2 \
-    MKL_NUM_THREADS=2 \
-    VLDRIVE_THREADS=2 \
+    OMP_NUM_THREADS=1 \
+    MKL_NUM_THREADS=1 \
+    VLDRIVE_WORKERS=2 \
+    VLDRIVE_THREADS=1 \
     VLDRIVE_DEFAULT_CHECKPOINT=/opt/vldrive/checkpoints/vldrive-mini
 
 COPY --from=builder /opt/venv /opt/venv

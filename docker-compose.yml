@@ -26,12 +26,13 @@ services:
     environment:
       VLDRIVE_PRESET: ${VLDRIVE_PRESET:-vldrive-mini}
       VLDRIVE_DTYPE: ${VLDRIVE_DTYPE:-fp32}
-      # threads = the CPUs this container really gets (os.cpu_count() in a container is the
-      # host's count); torch on 2 threads collapses on small ops when another busy process
-      # shares the cores, so keep co-located processes (loadtest below) at 1 thread.
-      VLDRIVE_THREADS: ${VLDRIVE_THREADS:-2}
-      OMP_NUM_THREADS: ${VLDRIVE_THREADS:-2}
-      MKL_NUM_THREADS: ${VLDRIVE_THREADS:-2}
+      # workers = the CPUs this container really gets (os.cpu_count() in a container is the
+      # host's count), one torch thread each: the model's ops are too small to split across
+      # cores (bench/results/capacity.md); co-located processes (loadtest below) 1 thread.
+      VLDRIVE_WORKERS: ${VLDRIVE_WORKERS:-2}
+      VLDRIVE_THREADS: ${VLDRIVE_THREADS:-1}
+      OMP_NUM_THREADS: ${VLDRIVE_THREADS:-1}
+      MKL_NUM_THREADS: ${VLDRIVE_THREADS:-1}
       # No default: passed through only when set on the host (or in .env), otherwise unset
       # in the container. A checkpoint path is a path inside the container, e.g.
       # /checkpoints/vldrive-small with the volume below uncommented.

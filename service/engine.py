@@ -119,13 +119,13 @@ class Engine:
         self._inflight = 0                   # jobs taken off the queue, not yet finished
         self.ready = threading.Event()
         self._threads: list[threading.Thread] = []
-        self.worker_batches = [0] * settings.workers     # batches each worker has run
-        self._warm = threading.Barrier(settings.workers)
+        self.worker_batches = [0] * settings.resolved_workers()     # batches each worker has run
+        self._warm = threading.Barrier(settings.resolved_workers())
         self.max_text_tokens = model.cfg.lm.max_text_tokens
 
     # ------------------------------------------------------------------ lifecycle
     def start(self) -> "Engine":
-        for i in range(self.settings.workers):
+        for i in range(self.settings.resolved_workers()):
             t = threading.Thread(target=self._run, args=(i,), name=f"vldrive-engine-{i}",
                                  daemon=True)
             t.start()
@@ -193,7 +193,9 @@ class Engine:
                 job.enqueued = job_enq
             self._queue.append(job)
             self.metrics.queue_depth.set(len(self._queue))
-            self._cond.notify()
+            # every waiter re-checks: an idle worker takes the job, a worker filling a batch
+            # may take it too (or learn that it has to stop waiting)
+            self._cond.notify_all()
         return job.future
 
     # ------------------------------------------------------------------ public API
@@ -299,7 +301,7 @@ class Engine:
             self.ready.set()
             log.info("engine ready: %s dtype=%s workers=%d threads=%d max_batch=%d "
                      "OMP_WAIT_POLICY=%s", self.model.cfg.name, self.model.dtype,
-                     self.settings.workers, torch.get_num_threads(), self.settings.max_batch,
+                     self.settings.resolved_workers(), torch.get_num_threads(), self.settings.max_batch,
                      os.environ.get("OMP_WAIT_POLICY", "(unset)"))
         while True:
             with self._cond:
@@ -309,6 +311,8 @@ class Engine:
                     return
                 first = self._queue.popleft()
                 self._inflight += 1
+                # a worker filling a batch stops waiting once every session is in flight
+                self._cond.notify_all()
             taken = 1
             try:
                 if isinstance(first, _TextJob):

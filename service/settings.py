@@ -29,10 +29,12 @@ class ServerSettings:
     max_lm_frame_stride: int = 8
     # Engine workers: threads that each take a batch off the queue and run the model on it,
     # concurrently (torch releases the GIL inside its ops). `threads` is each worker's torch
-    # intra-op thread count (0 = all cores ÷ workers). Small ops parallelise badly: on this
-    # model two 1-thread workers beat one 2-thread worker (bench/results/capacity.md).
-    workers: int = 1
-    threads: int = 0
+    # intra-op thread count. Defaults (0): one worker per core, 1 thread each — the model's
+    # ops are too small to split across cores (a 2-thread worker spends its time in OpenMP
+    # hand-offs, or spins against the transports with OMP_WAIT_POLICY=ACTIVE); measured in
+    # bench/results/capacity.md. For a server sharing its cores: --workers 1 --threads 1.
+    workers: int = 0                     # 0 = one per core
+    threads: int = 0                     # 0 = cores ÷ workers
     warmup: bool = True
     # the encoder's inference fast path (vldrive.fast_encoder: folded BN, cropped LiDAR
     # convs, sort-free pillars; equal to the eager encoder up to float rounding)
@@ -41,10 +43,13 @@ class ServerSettings:
     log_level: str = "info"
     drain_timeout_s: float = 20.0
 
+    def resolved_workers(self) -> int:
+        return self.workers if self.workers > 0 else (os.cpu_count() or 1)
+
     def resolved_threads(self) -> int:
         if self.threads > 0:
             return self.threads
-        return max(1, (os.cpu_count() or 1) // self.workers)
+        return max(1, (os.cpu_count() or 1) // self.resolved_workers())
 
     @classmethod
     def from_env(cls, env=None, base: "ServerSettings | None" = None) -> "ServerSettings":
@@ -79,7 +84,9 @@ class ServerSettings:
     def validate(self) -> "ServerSettings":
         if self.dtype not in ("fp32", "bf16"):
             raise ValueError(f"dtype: must be fp32 or bf16, got {self.dtype!r}")
-        for name in ("workers", "max_sessions", "max_batch", "queue_size", "max_frame_window",
+        if self.workers < 0 or self.threads < 0:
+            raise ValueError("workers / threads: must be >= 0 (0 = automatic)")
+        for name in ("max_sessions", "max_batch", "queue_size", "max_frame_window",
                      "max_lm_frame_stride", "max_body_bytes"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name}: must be >= 1, got {getattr(self, name)}")

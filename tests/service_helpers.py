@@ -18,7 +18,7 @@ PRESET = "vldrive-tiny"
 
 
 def make_engine(**overrides) -> Engine:
-    s = ServerSettings(preset=PRESET, warmup=False, threads=1, max_wait_ms=2.0)
+    s = ServerSettings(preset=PRESET, warmup=False, workers=1, threads=1, max_wait_ms=2.0)
     for k, v in overrides.items():
         setattr(s, k, v)
     clock = overrides.pop("clock", None)

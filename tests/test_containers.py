@@ -312,7 +312,7 @@ def test_compose_env_uses_vldrive_prefix_with_defaults(compose):
         for key in env:
             assert key.startswith("VLDRIVE_") or key in THREAD_VARS | OTHER_ALLOWED_ENV, f"{name}: {key}"
     server_env = _env(compose["services"]["server"])
-    for key in ("VLDRIVE_PRESET", "VLDRIVE_DTYPE", "VLDRIVE_THREADS"):
+    for key in ("VLDRIVE_PRESET", "VLDRIVE_DTYPE", "VLDRIVE_WORKERS", "VLDRIVE_THREADS"):
         assert re.fullmatch(r"\$\{" + key + r":-[^}]+\}", str(server_env[key])), \
             f"{key} should default via ${{{key}:-...}}: {server_env[key]!r}"
     for key in ("VLDRIVE_CHECKPOINT", "VLDRIVE_API_KEY"):     # passed through only when set
