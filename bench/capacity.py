@@ -267,7 +267,7 @@ def ramp_server(cfg: ServerConfig, logdir: Path, duration: float, warmup: float,
                 f"  server {row['server_cpu_cores']:.2f} client {row['client_cpu_cores']:.2f} "
                 f"cores {'ok' if row['ok'] else ''} {row['errors'] or ''}")
             # far past the knee: the rest of the ramp only measures a growing backlog
-            if row["answered_share"] < 0.8 or row["p99_ms"] > 20 * P99_LIMIT_MS:
+            if row["answered_share"] < 0.8 or row["p99_ms"] > 5 * P99_LIMIT_MS:
                 break
         ok = [r["vehicles"] for r in rows if r["ok"]]
         return {"name": cfg.name, "args": cfg.args, "env": cfg.env, "startup_s": startup,
@@ -284,6 +284,18 @@ def machine_peaks() -> dict:
     torch.set_num_threads(os.cpu_count() or 1)
     m = machine_numbers()
     return {"fp32_gflops": m["matmul_2048_fp32_gflops"], "bf16_gflops": m["matmul_2048_bf16_gflops"]}
+
+
+def counted_flops(fn) -> float:
+    """torch's flop counter cannot see oneDNN's fused convolution op: count the fast path
+    with its convolutions run as plain F.conv2d (the same convolutions on the same shapes)."""
+    import vldrive.fast_encoder as fe
+    from model_step import count_flops
+    packed, fe._MKLDNN = fe._MKLDNN, False
+    try:
+        return count_flops(fn)[0]
+    finally:
+        fe._MKLDNN = packed
 
 
 def gflop_per_frame(checkpoint: str, dtype: str) -> dict:
@@ -303,7 +315,7 @@ def gflop_per_frame(checkpoint: str, dtype: str) -> dict:
         f = model.encode(x)
         eager, _ = count_flops(lambda: model.encode(x))
         model.use_fast_encoder()
-        fast, _ = count_flops(lambda: model.encode(x))
+        fast = counted_flops(lambda: model.encode(x))
         for _ in range(2 * model.cfg.frame_window):              # fill the window
             model.step([st], f)
         step, _ = count_flops(lambda: model.step([st.clone()], f))
@@ -344,7 +356,8 @@ def paper_preset_latency(preset: str, dtype: str, batches=(1, 8), reps: int = 3)
             e, s = float(np.median(enc_t)), float(np.median(step_t))
             out[f"b{B}"] = {"encoder_ms": 1e3 * e, "step_ms": 1e3 * s,
                             "frame_ms": 1e3 * (e + s) / B, "fps": B / (e + s)}
-        enc, f1 = count_flops(lambda: model.encode(x1))
+        enc = counted_flops(lambda: model.encode(x1))
+        f1 = model.encode(x1)
         step, _ = count_flops(lambda: model.step([states[0].clone()], f1))
         out["gflop"] = {"fast_encoder_gflop": enc / 1e9, "step_gflop": step / 1e9,
                         "frame_gflop": (enc + step) / 1e9}
@@ -430,6 +443,11 @@ CONFIGS = {
     "bf16-max-batch-1": lambda: ServerConfig("bf16-max-batch-1",
                                              ["--dtype", "bf16", "--max-batch", "1"]),
     "fp32-eager": lambda: ServerConfig("fp32-eager", ["--dtype", "fp32", "--no-fast-encoder"]),
+    # the server's defaults before issue 10 (eager encoder, one 2-thread worker, PASSIVE);
+    # the LM path's rewrite cannot be switched off, so this is an upper bound of "before"
+    "fp32-before": lambda: ServerConfig("fp32-before",
+                                        ["--dtype", "fp32", "--no-fast-encoder", "--workers",
+                                         "1", "--threads", "2"], {"OMP_WAIT_POLICY": "PASSIVE"}),
     # thread layouts (the default is whatever `vldrive serve` picks; these pin one each)
     "fp32-w1t2-passive": lambda: ServerConfig("fp32-w1t2-passive",
                                               ["--dtype", "fp32", "--workers", "1", "--threads", "2"],
@@ -450,11 +468,52 @@ CONFIGS = {
 }
 
 
+def paper_gflop(preset: str) -> dict:
+    import torch
+    from model_step import build_model, calibrate_scorer, count_flops
+    from vldrive.synthetic import synthetic_sensors
+    model, _ = build_model(preset)
+    model = model.to(torch.bfloat16).eval()
+    model.use_fast_encoder()
+    with torch.inference_mode():
+        x1 = synthetic_sensors(model.cfg.encoder, 1, points=20000)
+        calibrate_scorer(model, [model.encode(x1)])
+        st = model.new_state()
+        model.set_instruction(st, list(range(1, 13)))
+        enc = counted_flops(lambda: model.encode(x1))
+        f1 = model.encode(x1)
+        step, _ = count_flops(lambda: model.step([st], f1))
+    return {"fast_encoder_gflop": enc / 1e9, "step_gflop": step / 1e9,
+            "frame_gflop": (enc + step) / 1e9}
+
+
+def recount(out: Path) -> int:
+    """Re-count the GFLOP figures of a finished run (the counting, not the timings)."""
+    import torch
+    from vldrive.config import default_checkpoint
+    torch.set_num_threads(os.cpu_count() or 1)
+    res = json.loads(Path(str(out) + ".json").read_text())
+    ckpt = default_checkpoint()
+    gf = {dt: gflop_per_frame(ckpt, dt) for dt in ("fp32", "bf16")}
+    for p in res.get("paper", []):
+        p["gflop"] = gf[p["preset"]] = paper_gflop(p["preset"])
+    res["gflop"] = gf
+    for r in res["servers"]:
+        r["gflop"] = gf.get("vldrive-tinyllama" if "tinyllama" in r["name"] else
+                            "bf16" if "bf16" in r["name"] else "fp32", {})
+    Path(str(out) + ".json").write_text(json.dumps(res, indent=1))
+    Path(str(out) + ".md").write_text(markdown(res))
+    print(f"rewrote {out}.md")
+    return 0
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    p.add_argument("--configs", default="fp32,fp32-max-batch-1,bf16,bf16-max-batch-1")
-    p.add_argument("--ramp", default="1,2,4,8,12,16,20,24,32")
-    p.add_argument("--baseline-ramp", default="1,2,3,4,6,8")
+    p.add_argument("--configs", default="fp32,fp32-max-batch-1,fp32-before,bf16,"
+                                        "bf16-max-batch-1,fp32-w1t2-passive,fp32-w1t2-active,"
+                                        "tinyllama-bf16")
+    p.add_argument("--ramp", default="1,2,3,4,6,8,12,16")
+    p.add_argument("--baseline-ramp", default="1,2,3,4,6")
     p.add_argument("--paper-ramp", default="1,2")
     p.add_argument("--paper", default="vldrive-tinyllama,vldrive-llama-star",
                    help="paper presets timed in-process (empty: none)")
@@ -463,7 +522,11 @@ def main(argv=None) -> int:
     p.add_argument("--points", type=int, default=20000)
     p.add_argument("--server-env", default="", help="KEY=VALUE,... for every server")
     p.add_argument("--out", default=str(ROOT / "bench" / "results" / "capacity"))
+    p.add_argument("--recount-flops", action="store_true",
+                   help="re-count the GFLOP of an existing OUT.json and rewrite OUT.md")
     a = p.parse_args(argv)
+    if a.recount_flops:
+        return recount(Path(a.out))
     out = Path(a.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     logdir = out.parent / "capacity-logs"

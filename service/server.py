@@ -38,7 +38,10 @@ def resolve_checkpoint(s: ServerSettings) -> str | None:
 
 
 def load_model(s: ServerSettings):
-    ckpt = resolve_checkpoint(s)
+    return _load(s, resolve_checkpoint(s))
+
+
+def _load(s: ServerSettings, ckpt: str | None):
     if ckpt:
         model, tok = load_checkpoint(ckpt, dtype=s.dtype)
         log.info("loaded checkpoint %s (%s, %s)", ckpt, model.cfg.name, s.dtype)
@@ -55,8 +58,11 @@ def load_model(s: ServerSettings):
 
 def build_engine(s: ServerSettings) -> Engine:
     # publish the checkpoint actually loaded (GET /v1/model), not the flag
-    s = dataclasses.replace(s, checkpoint=resolve_checkpoint(s))
-    model, tok = load_model(s)
+    # (resolved once: re-resolving the published None would load the default checkpoint,
+    # which made `--checkpoint none` serve the shipped model)
+    ckpt = resolve_checkpoint(s)
+    s = dataclasses.replace(s, checkpoint=ckpt)
+    model, tok = _load(s, ckpt)
     return Engine(model, tok, s, Metrics())
 
 

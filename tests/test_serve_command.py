@@ -66,3 +66,13 @@ def test_make_serve_ready_within_60s_and_drains_on_sigterm():
         if proc.poll() is None:
             os.killpg(proc.pid, signal.SIGKILL)
             proc.wait()
+
+
+def test_checkpoint_none_serves_the_preset_not_the_default_checkpoint():
+    from service.engine import model_info
+    from service.server import build_engine
+    from service.settings import ServerSettings
+    eng = build_engine(ServerSettings(checkpoint="none", preset="vldrive-tiny", warmup=False,
+                                      workers=1, threads=1, fast_encoder=False))
+    assert eng.model.cfg.name == "vldrive-tiny"
+    assert model_info(eng)["checkpoint"] is None and model_info(eng)["preset"] == "vldrive-tiny"
