@@ -135,6 +135,7 @@ class StepStats:
     n_vehicles: int
     offered: int = 0
     answered: int = 0
+    completed: int = 0                 # answers received inside the window, whenever due
     errors: dict = field(default_factory=dict)
     latencies_ms: list = field(default_factory=list)
     batches: list = field(default_factory=list)
@@ -152,6 +153,7 @@ class StepStats:
         return {
             "vehicles": self.n_vehicles, "offered_fps": self.offered / self.window_s,
             "answered_fps": self.answered / self.window_s, "answered_share": share,
+            "completed_fps": self.completed / self.window_s,
             "p50_ms": p50, "p99_ms": p99,
             "mean_batch": float(np.mean(self.batches)) if self.batches else float("nan"),
             "server_cpu_cores": self.server_cpu, "client_cpu_cores": self.client_cpu,
@@ -202,6 +204,8 @@ async def run_load(target: str, frames: list[bytes], n_vehicles: int, duration_s
                 body = heads[i][k] + frames[(k + i) % len(frames)]
                 try:
                     raw = await step(body, timeout=5.0)
+                    if t_meas <= loop.time() < t_end:
+                        st.completed += 1
                 except grpc.aio.AioRpcError as e:
                     if counted:
                         name = e.code().name
@@ -262,7 +266,8 @@ def ramp_server(cfg: ServerConfig, logdir: Path, duration: float, warmup: float,
             row = st.summary()
             rows.append(row)
             log(f"  {cfg.name:>14} N={n:3d}  offered {row['offered_fps']:6.1f}/s  answered "
-                f"{row['answered_fps']:6.1f}/s ({100 * row['answered_share']:5.1f}%)  p50 "
+                f"{row['answered_fps']:6.1f}/s ({100 * row['answered_share']:5.1f}%)  completed "
+                f"{row['completed_fps']:6.1f}/s  p50 "
                 f"{row['p50_ms']:7.1f}  p99 {row['p99_ms']:7.1f} ms  batch {row['mean_batch']:5.2f}"
                 f"  server {row['server_cpu_cores']:.2f} client {row['client_cpu_cores']:.2f} "
                 f"cores {'ok' if row['ok'] else ''} {row['errors'] or ''}")
@@ -375,6 +380,8 @@ def fmt(x, nd=1) -> str:
 def markdown(res: dict) -> str:
     L = ["# Fleet capacity of one replica (vehicles at 10 Hz)", ""]
     m = res["meta"]
+    if m.get("note"):
+        L += [f"- note: {m['note']}"]
     L += [f"- date: {m['date']}", f"- command: `{m['command']}`",
           f"- machine: {m['machine']}; client (this script, one process) and server on the "
           f"same {m['cores']} cores",
@@ -387,35 +394,43 @@ def markdown(res: dict) -> str:
           f"model {res['gflop']['fp32']['model_gflop']:.3f} (encoder "
           f"{res['gflop']['fp32']['encoder_gflop']:.3f} + step {res['gflop']['fp32']['step_gflop']:.3f} at "
           "a full window); the server's fast encoder computes "
-          f"{res['gflop']['fp32']['fast_encoder_gflop']:.3f} of the encoder's (it skips cells the BEV "
-          "crop drops): shares of the peak below are of what is computed",
+          f"{res['gflop']['fp32']['fast_encoder_gflop']:.3f} of the encoder's "
+          f"{res['gflop']['fp32']['encoder_gflop']:.3f} (it skips cells the BEV crop drops): shares "
+          "of the peak below are of what is computed",
           f"- machine peak (2048³ matmul, {m['cores']} threads): fp32 "
           f"{res['peaks']['fp32_gflops']:.0f} GFLOP/s, bf16 {res['peaks']['bf16_gflops']:.0f} GFLOP/s",
           ""]
     L += ["## Capacity", "",
           "| config | server flags | capacity (vehicles) | answered frames/s at capacity | "
-          "GFLOP / frame computed | achieved GFLOP/s | share of bf16 peak | share of fp32 peak |",
-          "|---|---|---:|---:|---:|---:|---:|---:|"]
+          "GFLOP / frame computed | achieved GFLOP/s | share of bf16 peak | share of fp32 peak | "
+          "most frames/s completed in a ramp step (share of bf16 peak) |",
+          "|---|---|---:|---:|---:|---:|---:|---:|---:|"]
     for r in res["servers"]:
         cap = r["capacity"]
         row = next((x for x in r["rows"] if x["vehicles"] == cap), None)
         g = r.get("gflop", {}).get("frame_gflop", float("nan"))
         fps = row["answered_fps"] if row else 0.0
         ach = fps * g
+        top = max((x.get("completed_fps", x["answered_fps"]) for x in r["rows"]), default=0.0)
         L.append(f"| {r['name']} | `{' '.join(r['args'])}` {' '.join(f'{k}={v}' for k, v in r['env'].items())} "
                  f"| **{cap}** | {fmt(fps)} | {fmt(g, 3)} | {fmt(ach)} | "
                  f"{fmt(100 * ach / res['peaks']['bf16_gflops'])}% | "
-                 f"{fmt(100 * ach / res['peaks']['fp32_gflops'])}% |")
+                 f"{fmt(100 * ach / res['peaks']['fp32_gflops'])}% | "
+                 f"{fmt(top)} ({fmt(100 * top * g / res['peaks']['bf16_gflops'])}%) |")
+    L += ["", "answered = frames DUE in the measured window that were answered (at any time); "
+          "completed = answers RECEIVED in the window (the server's throughput).", ""]
     L += ["", "## Ramps", "",
-          "| config | N | offered /s | answered /s | answered | p50 ms | p99 ms | mean batch | "
-          "server CPU cores | client CPU cores | errors |",
-          "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|"]
+          "| config | N | offered /s | answered /s | answered | completed /s | p50 ms | p99 ms | "
+          "mean batch | server CPU cores | server CPU ms / frame | client CPU cores | errors |",
+          "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|"]
     for r in res["servers"]:
         for x in r["rows"]:
             L.append(f"| {r['name']} | {x['vehicles']}{' ✓' if x['ok'] else ''} | "
                      f"{fmt(x['offered_fps'])} | {fmt(x['answered_fps'])} | "
-                     f"{fmt(100 * x['answered_share'])}% | {fmt(x['p50_ms'])} | {fmt(x['p99_ms'])} | "
+                     f"{fmt(100 * x['answered_share'])}% | {fmt(x.get('completed_fps', float('nan')))} | "
+                     f"{fmt(x['p50_ms'])} | {fmt(x['p99_ms'])} | "
                      f"{fmt(x['mean_batch'], 2)} | {fmt(x['server_cpu_cores'], 2)} | "
+                     f"{fmt(1e3 * x['server_cpu_cores'] / max(x.get('completed_fps', x['answered_fps']), 1e-9))} | "
                      f"{fmt(x['client_cpu_cores'], 2)} | "
                      f"{', '.join(f'{k} {v}' for k, v in x['errors'].items()) or ''} |")
     if res.get("paper"):
