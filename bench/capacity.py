@@ -443,11 +443,47 @@ def markdown(res: dict) -> str:
                 if b:
                     L.append(f"| {p['preset']} | {p['dtype']} | {B} | {fmt(b['encoder_ms'])} | "
                              f"{fmt(b['step_ms'])} | {fmt(b['frame_ms'])} | {fmt(b['fps'])} |")
+    L += targets(res)
     base = {r["name"]: r["capacity"] for r in res["servers"]}
     if "fp32" in base and "fp32-max-batch-1" in base:
         L += ["", f"Batching: capacity {base['fp32']} vs {base['fp32-max-batch-1']} with "
                   f"`--max-batch 1` (×{base['fp32'] / max(base['fp32-max-batch-1'], 1):.1f})."]
     return "\n".join(L) + "\n"
+
+
+def targets(res: dict) -> list[str]:
+    """Issue 10's targets against this run's figures."""
+    cap = {r["name"]: r for r in res["servers"]}
+    peak = res["peaks"]["bf16_gflops"]
+
+    def share(name):
+        r = cap.get(name)
+        if not r:
+            return float("nan")
+        row = next((x for x in r["rows"] if x["vehicles"] == r["capacity"]), None)
+        return 100 * (row["answered_fps"] if row else 0) * r["gflop"]["frame_gflop"] / peak
+
+    L = ["", "## Targets (issue 10)", "",
+         "| target | measured | met |", "|---|---|---|"]
+    for name in ("fp32", "bf16"):
+        if name in cap:
+            c = cap[name]["capacity"]
+            L.append(f"| default model ({name}): ≥ 16 vehicles at 10 Hz | {c} | "
+                     f"{'yes' if c >= 16 else 'no'} |")
+            b = cap.get(f"{name}-max-batch-1")
+            if b:
+                L.append(f"| {name}: ≥ 4× the `--max-batch 1` capacity | {c} vs {b['capacity']} | "
+                         f"{'yes' if c >= 4 * max(b['capacity'], 1) else 'no'} |")
+            L.append(f"| {name}: ≥ 25% of the bf16 matmul rate at the capacity load | "
+                     f"{fmt(share(name))}% | {'yes' if share(name) >= 25 else 'no'} |")
+    for p in res.get("paper", []):
+        b1, b8 = p.get("b1", {}), p.get("b8", {})
+        L.append(f"| {p['preset']} bf16: ≤ 150 ms / frame at batch 1; ≥ 15 frames/s at batch 8 | "
+                 f"{fmt(b1.get('frame_ms', float('nan')))} ms; {fmt(b8.get('fps', float('nan')))} /s | "
+                 f"{'yes' if b1.get('frame_ms', 1e9) <= 150 and b8.get('fps', 0) >= 15 else 'no'} |")
+    L += ["", "Where the time goes, what was tried and what would move the missed targets: "
+              "`bench/results/capacity_analysis.md`."]
+    return L
 
 
 CONFIGS = {
