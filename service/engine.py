@@ -301,8 +301,8 @@ class Engine:
             self.ready.set()
             log.info("engine ready: %s dtype=%s workers=%d threads=%d max_batch=%d "
                      "OMP_WAIT_POLICY=%s", self.model.cfg.name, self.model.dtype,
-                     self.settings.resolved_workers(), torch.get_num_threads(), self.settings.max_batch,
-                     os.environ.get("OMP_WAIT_POLICY", "(unset)"))
+                     self.settings.resolved_workers(), torch.get_num_threads(),
+                     self.settings.max_batch, os.environ.get("OMP_WAIT_POLICY", "(unset)"))
         while True:
             with self._cond:
                 while not self._queue and not self._stop:

@@ -220,7 +220,7 @@ class FastPillars(nn.Module):
         valid = (torch.arange(P, device=dev)[None, :] < n).reshape(-1)  # (B·P,) ragged rows
         valid &= (x >= self.min_x) & (x < self.max_x) & (y >= self.min_y) & (y < self.max_y)
         mins = torch.tensor([self.min_x, self.min_y], dtype=torch.float32, device=dev)
-        ixy = ((pts[:, :2] - mins) * self.ppm).long()                   # (B·P, 2) ∈ [0, G] if valid
+        ixy = ((pts[:, :2] - mins) * self.ppm).long()                   # (B·P, 2) in [0, G]
         b_idx = torch.arange(B, device=dev).repeat_interleave(P)
         # dense cell id over (b, G - ix, iy): canvas row G-1-ix is cell row G-ix minus one, so
         # the canvas is a slice of the grid; cell row 0 (ix = G) clamps onto canvas row 0.
