@@ -99,13 +99,13 @@ class Server:
         self.proc = subprocess.Popen(args, cwd=ROOT, env=env, stdout=self._log,
                                      stderr=subprocess.STDOUT)
         ch = grpc.insecure_channel(f"127.0.0.1:{self.grpc_port}")
-        stub = health_pb2_grpc.HealthStub(ch)
+        health = health_pb2_grpc.HealthStub(ch)
         try:
             while time.monotonic() - t0 < timeout:
                 if self.proc.poll() is not None:
                     raise RuntimeError(f"server {self.cfg.name} exited: {self.tail()}")
                 try:
-                    r = stub.Check(health_pb2.HealthCheckRequest(service=""), timeout=1.0)
+                    r = health.Check(health_pb2.HealthCheckRequest(service=""), timeout=1.0)
                     if r.status == health_pb2.HealthCheckResponse.SERVING:
                         return time.monotonic() - t0
                 except grpc.RpcError:

@@ -78,8 +78,12 @@ def test_pillars_exact_including_clamped_edges(x_range, y_range, impl):
     torch.testing.assert_close(out, ref, rtol=0, atol=1e-5)
 
 
+@pytest.mark.parametrize("packed", [True, False])
 @pytest.mark.parametrize("preset", ["vldrive-tiny", "vldrive-mini"])
-def test_fast_encoder_equals_eager(preset):
+def test_fast_encoder_equals_eager(preset, packed, monkeypatch):
+    import vldrive.fast_encoder as fe
+    if not packed:              # the plain-conv fallback where oneDNN's fused ops are absent
+        monkeypatch.setattr(fe, "_MKLDNN", False)
     cfg = VLDriveConfig.from_name(preset).encoder
     enc = _encoder(cfg)
     fast = build_fast_encoder(enc)

@@ -9,16 +9,19 @@ each measured by bench/encoder.py:
 * **Conv + BN folding (cameras).** Every ResNet-d BatchNorm directly follows a convolution, so
   in eval mode it is an affine map folded into that convolution's weight and bias: 27 fewer
   passes over the activations per view.
-* **channels_last** for the camera convolutions (oneDNN's native layout: no reorders between
-  layers).
+* **Packed oneDNN convolutions** (`PackedConv`): the weight reordered once into oneDNN's
+  blocked layout instead of on every call, the ReLU and the ResNet's residual add fused into
+  the convolution, activations channels_last throughout.
 * **LiDAR: compute only what the crop keeps.** The BEV map is cropped ``[c:-c]`` after the
   2×2 stride-2 ``reduce_size`` conv, so only a ``2(R-2c)``-wide window of the stride-2 map and a
   one-pixel halo of the 3×3 ``output`` conv's input are ever read: ``output`` and
-  ``reduce_size`` run on that window only (at the shipped sizes 42² of 60² pixels: ~half the
-  FLOPs of the whole encoder were spent on cells the crop throws away).
-* **Pillars without a sort.** ``torch.unique`` over the points' pillar keys is replaced by a
-  dense (B, G+1, G+1) grid indexed by the key itself (the grid is small: 120² cells per frame
-  at the shipped sizes), and the PointNet's BatchNorms are folded into its linears.
+  ``reduce_size`` run on that window only (at the shipped sizes 42² of 60² pixels: ~a quarter
+  of the encoder's FLOPs were spent on cells the crop throws away).
+* **Pillars without ``torch.unique``** (`FastPillars`): bucketing, decoration and the
+  per-pillar max as compiled passes (`vldrive.pillars_kernel`, numba, GIL released), the
+  PointNet (BatchNorms folded into its linears) as two GEMMs; without numba, a torch version
+  over a dense (B, G+1, G+1) cell grid with the points sorted by cell.
+* **The DETR decoder batch-first** (`FastDecoder`), over the eager decoder's weights.
 
 BatchNorms that follow a ReLU (the LiDAR conv stack: Conv → ReLU → BN) cannot fold into the
 conv before them, and folding them into the next conv is inexact at the zero-padded border;
