@@ -68,6 +68,11 @@ _JPEG_MAGIC = b"\xff\xd8\xff"
 # rejected from the header alone (any other size is rejected from the header too, before
 # decoding: the guard is the exact-size check, done without touching the pixel data).
 BOMB_FACTOR = 4
+# Finite but absurd values overflow float32 inside the model (speed 1e30 through the velocity
+# embedding, LiDAR z / intensity 3e38 through the PointNet) and poison the session's caches and
+# memory bank for good; they are refused here, before the session is touched.
+MAX_SPEED = 100.0                  # m/s (360 km/h)
+MAX_LIDAR_ABS = 1000.0             # metres for x, y, z; the intensity within the same bound
 _OPEN_ERRORS = (SyntaxError, OSError, ValueError, IndexError, TypeError, KeyError,
                 EOFError, struct.error, MemoryError)
 
@@ -287,6 +292,8 @@ class SensorCodec:
             raise invalid("speed", f"must be finite, got {s!r}")
         if s < 0:
             raise invalid("speed", f"must be >= 0, got {s!r}")
+        if s > MAX_SPEED:
+            raise invalid("speed", f"must be <= {MAX_SPEED:g} m/s, got {s!r}")
         return s
 
     @staticmethod
@@ -301,6 +308,10 @@ class SensorCodec:
         if not np.isfinite(pts).all():
             bad = int(np.flatnonzero(~np.isfinite(pts).all(axis=1))[0])
             raise invalid("lidar", f"non-finite value in point {bad}")
+        if pts.size and np.abs(pts).max() > MAX_LIDAR_ABS:
+            bad = int(np.flatnonzero((np.abs(pts) > MAX_LIDAR_ABS).any(axis=1))[0])
+            raise invalid("lidar", f"value out of range in point {bad} "
+                                   f"(|x|, |y|, |z|, |intensity| must be <= {MAX_LIDAR_ABS:g})")
         return pts
 
     def _wrong_size(self, field: str, view: str, w: int, h: int):

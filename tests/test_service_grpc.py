@@ -96,6 +96,10 @@ def test_grpc_status_codes(stack):
     with pytest.raises(grpc.RpcError) as e:
         stub.Step(proto_step(4, session_id=sid, speed=-2.0))
     assert e.value.details() == "speed: must be >= 0, got -2.0"
+    with pytest.raises(grpc.RpcError) as e:
+        stub.Step(proto_step(4, session_id=sid, speed=1e30))     # finite in float32
+    assert (e.value.code(), e.value.details()) == (grpc.StatusCode.INVALID_ARGUMENT,
+                                                   "speed: must be <= 100 m/s, got 1.0000000150474662e+30")
     s = stub.GetSession(pb.SessionRef(session_id=sid))
     assert s.frames_seen == 1 and s.last_frame_index == 3 and s.instruction == INSTR
 

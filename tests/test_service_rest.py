@@ -179,6 +179,8 @@ def _bad_frames():
 
     nan_lidar = np.zeros((5, 4), np.float32)
     nan_lidar[3, 2] = np.nan
+    huge_lidar = np.zeros((5, 4), np.float32)
+    huge_lidar[2, 3] = 3e38
     return [
         ("missing camera", drop("rear"),
          "cameras.rear: missing camera view (expected front, left, right, rear)"),
@@ -196,6 +198,11 @@ def _bad_frames():
         ("speed nan", setk("speed", math.nan), "speed: must be finite, got nan"),
         ("speed inf", setk("speed", math.inf), "speed: must be finite, got inf"),
         ("negative speed", setk("speed", -1.0), "speed: must be >= 0, got -1.0"),
+        # finite but absurd: once overflowed float32 inside the model and poisoned the session
+        ("speed 1e30", setk("speed", 1e30), "speed: must be <= 100 m/s, got 1e+30"),
+        ("speed 1e39", setk("speed", 1e39), "speed: must be <= 100 m/s, got 1e+39"),
+        ("lidar 3e38", setk("lidar", base64.b64encode(huge_lidar.tobytes()).decode()),
+         "lidar: value out of range in point 2 (|x|, |y|, |z|, |intensity| must be <= 1000)"),
         ("empty instruction", setk("instruction", "   "), "instruction: must not be empty"),
         ("long instruction", setk("instruction", "turn left " * 200),
          lambda m: m.startswith("instruction: too long (")),

@@ -418,9 +418,9 @@ def sensor_spec(cfg: VLDriveConfig) -> dict:
         "normalisation": {"mean": [0.485, 0.456, 0.406], "std": [0.229, 0.224, 0.225]},
         "lidar": {"format": "float32 little-endian, N x 4 (x, y, z, intensity)",
                   "frame": "LMDrive model LiDAR frame (after the agent's -90 degree rotation)",
-                  "max_points": e.max_points, "ego_box_m": sn.ego_box,
+                  "max_points": e.max_points, "ego_box_m": sn.ego_box, "max_abs_value": 1000.0,
                   "x_range": list(e.lidar_x_range), "y_range": list(e.lidar_y_range)},
-        "speed": "m/s, finite, >= 0",
+        "speed": "m/s, finite, 0 <= speed <= 100",
         "tokens_per_frame": e.n_tokens,
         "token_dim": e.d_model,
     }
