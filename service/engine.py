@@ -384,10 +384,15 @@ class Engine:
                 live.append(j)
         if not live:
             return
+        # a frame's instruction / notice changes its session's text before the step runs:
+        # keep the state it had, so a step that fails leaves the session exactly as it was
+        snapshots: dict[int, object] = {}
         try:
             with torch.inference_mode():
                 feats = self.model.encode(self.codec.collate([j.frame for j in live]))
                 for j in live:
+                    if j.instruction is not None or j.notice is not None:
+                        snapshots[id(j)] = j.session.state.clone()
                     if j.instruction is not None:
                         self.model.set_instruction(j.session.state, j.instruction[1])
                     if j.notice is not None:
@@ -395,12 +400,17 @@ class Engine:
                 results = self.model.step([j.session.state for j in live], feats)
             outcomes = []
             for j, r in zip(live, results):
+                if not r.ok:
+                    outcomes.append((j, r, None, None))
+                    continue
                 ctrl = j.session.controller.copy()     # commit the PID windows only on success
                 c = ctrl.step(r.waypoints.numpy(), j.speed)
                 outcomes.append((j, r, c, ctrl))
         except Exception as e:
             log.exception("batch failed")
             for j in live:
+                if id(j) in snapshots:
+                    j.session.state = snapshots[id(j)]
                 j.future.set_exception(ServiceError(Code.INTERNAL, f"internal error: {e}"))
             return
         done = self.clock()
@@ -409,6 +419,14 @@ class Engine:
         self.metrics.model_ms.observe(model_ms)
         for j, r, c, ctrl in outcomes:
             s = j.session
+            if not r.ok:              # nothing of this frame was committed; batch-mates were
+                if id(j) in snapshots:
+                    s.state = snapshots[id(j)]
+                self.metrics.rejections.labels("non_finite").inc()
+                j.future.set_exception(ServiceError(
+                    Code.INTERNAL, "waypoints: the model's output for this frame is not finite; "
+                                   "the session is unchanged", field="waypoints"))
+                continue
             s.controller = ctrl
             if j.instruction is not None:
                 s.instruction, s.notices = j.instruction[0], []

@@ -36,6 +36,7 @@ class StepResult:
     kept_tokens: int
     committed: bool              # this frame entered the LM cache
     evicted_frames: int
+    ok: bool = True              # False: a non-finite feature or output; nothing committed
 
 
 @dataclass
@@ -180,10 +181,19 @@ class VLDrive(nn.Module):
         wp, end = self.heads(h[last])                                   # (B, K, 2), (B, 2)
         p_end = torch.softmax(end.float(), dim=-1)[:, 1].tolist()
         wp, end = wp.float(), end.float()
+        # a session whose features or outputs are not finite is not committed: its NaN/inf
+        # would stay in its memory bank and caches for good. Its batch-mates are unaffected
+        # (every layer is per row, attention per session) and commit as usual.
+        ok = (torch.isfinite(feats).flatten(1).all(1) & torch.isfinite(wp).flatten(1).all(1)
+              & torch.isfinite(end).all(1)).tolist()
 
         # ---- commit: from here on nothing can fail halfway
         out = []
         for b, s in enumerate(states):
+            if not ok[b]:
+                out.append(StepResult(wp[b], end[b], p_end[b], False, counts[b], False, 0,
+                                      ok=False))
+                continue
             s.memory.append(feats[b])
             while len(s.memory) > s.memory_frames:
                 s.memory.popleft()
