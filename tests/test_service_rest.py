@@ -204,6 +204,8 @@ def _bad_frames():
         ("lidar 3e38", setk("lidar", base64.b64encode(huge_lidar.tobytes()).decode()),
          "lidar: value out of range in point 2 (|x|, |y|, |z|, |intensity| must be <= 1000)"),
         ("empty instruction", setk("instruction", "   "), "instruction: must not be empty"),
+        ("huge instruction", setk("instruction", "a" * 100_000),
+         "instruction: too long (100000 characters; 128 tokens are at most 2688 characters)"),
         ("long instruction", setk("instruction", "turn left " * 200),
          lambda m: m.startswith("instruction: too long (")),
         ("non-utf8 notice", setk("notice", "bad \udc80 text"), "notice: not valid UTF-8"),

@@ -256,3 +256,20 @@ def test_validate_text_too_long(tok):
     assert str(e.value) == f"session.instruction: too long ({n} tokens > max {n - 1})"
     with pytest.raises(ValueError, match=r"^max_tokens: "):
         tok.validate_text(text, "instruction", 0)
+
+
+def test_oversized_text_refused_before_tokenising(monkeypatch):
+    from vldrive.tokenizer import default_tokenizer
+    tok = default_tokenizer()
+    limit = 16 * (tok.max_token_chars + 8)
+
+    def no_encode(*a, **k):
+        raise AssertionError("an oversized text must be refused before it is tokenised")
+    monkeypatch.setattr(tok, "encode", no_encode)
+    with pytest.raises(ValueError, match=rf"^notice: too long \({limit + 1} characters; "
+                                         rf"16 tokens are at most {limit} characters\)$"):
+        tok.validate_text("x" * (limit + 1), "notice", 16)
+    with pytest.raises(ValueError, match=r"^notice: too long \(8000000 bytes; "):
+        tok.validate_text(b"x" * 8_000_000, "notice", 16)
+    monkeypatch.undo()
+    assert tok.validate_text("turn left", "notice", 16)          # short text still passes

@@ -123,6 +123,16 @@ class InstructionTokenizer:
 
     # -- vocabulary ----------------------------------------------------------------------------
     @property
+    def max_token_chars(self) -> int:
+        """The longest vocabulary entry, in characters (an upper bound of what one token
+        covers: subword markers only make entries longer)."""
+        n = self.__dict__.get("_max_token_chars")
+        if n is None:
+            n = self.__dict__["_max_token_chars"] = max(
+                (len(t) for t in self._tok.get_vocab(with_added_tokens=True)), default=1)
+        return n
+
+    @property
     def vocab_size(self) -> int:
         return self._tok.get_vocab_size(with_added_tokens=True)
 
@@ -170,6 +180,16 @@ class InstructionTokenizer:
         """Check a client's text and return its ids (see the module function)."""
         if isinstance(max_tokens, bool) or not isinstance(max_tokens, int) or max_tokens < 1:
             raise ValueError(f"max_tokens: must be a positive integer, got {max_tokens!r}")
+        # cheap length bound first: tokenising megabytes holds the GIL for seconds (an 8 MB
+        # instruction took 15 s to be refused). No text of max_tokens tokens is longer than
+        # this, whitespace between the tokens included (UTF-8: ≤ 4 bytes per character).
+        limit = max_tokens * (self.max_token_chars + 8)
+        n = len(text) if isinstance(text, (str, bytes, bytearray, memoryview)) else 0
+        if isinstance(text, (bytes, bytearray, memoryview)) and n > 4 * limit or \
+                isinstance(text, str) and n > limit:
+            unit = "characters" if isinstance(text, str) else "bytes"
+            raise ValueError(f"{field}: too long ({n} {unit}; {max_tokens} tokens are at most "
+                             f"{limit} characters)")
         if isinstance(text, (bytes, bytearray, memoryview)):
             try:
                 text = bytes(text).decode("utf-8")
