@@ -6,7 +6,6 @@ session-level failures (unknown session, wrong key) end it.
 """
 from __future__ import annotations
 
-import hmac
 import logging
 from concurrent import futures
 
@@ -20,7 +19,7 @@ from vldrive.v1 import policy_pb2_grpc as pb_grpc
 from . import wire
 from .engine import Engine, model_info
 from .errors import Code, ServiceError
-from .sessions import owner_of
+from .sessions import key_matches, owner_of
 
 log = logging.getLogger("vldrive.grpc")
 SERVICE = "vldrive.v1.Policy"
@@ -40,7 +39,7 @@ class PolicyServicer(pb_grpc.PolicyServicer):
         auth = md.get("authorization", "")
         if token is None and auth.lower().startswith("bearer "):
             token = auth[7:]
-        if token is None or not hmac.compare_digest(token, key):
+        if token is None or not key_matches(token, key):
             raise ServiceError(Code.UNAUTHENTICATED, "authorization: missing or wrong API key")
         return owner_of(token)
 

@@ -6,7 +6,6 @@ messages (answers then come back as protobuf too), so frames need not be inflate
 from __future__ import annotations
 
 import asyncio
-import hmac
 import json
 
 from fastapi import FastAPI, Request
@@ -24,7 +23,7 @@ from .errors import Code, ServiceError, invalid
 from .metrics import CONTENT_TYPE_LATEST
 from .schemas import (CloseJSON, CreateSessionJSON, ErrorJSON, SessionJSON, StepJSON,
                       StepResponseJSON, TextJSON)
-from .sessions import owner_of
+from .sessions import key_matches, owner_of
 
 PROTO = "application/x-protobuf"
 _ERRORS = {s: {"model": ErrorJSON} for s in (401, 404, 409, 413, 422, 429, 503, 504)}
@@ -58,8 +57,10 @@ def create_app(engine: Engine) -> FastAPI:
             if path.startswith("/v1/"):
                 if settings.api_key is not None:
                     auth = request.headers.get("authorization", "")
-                    token = auth[7:] if auth.lower().startswith("bearer ") else None
-                    if token is None or not hmac.compare_digest(token, settings.api_key):
+                    token = request.headers.get("x-api-key")      # as gRPC accepts it
+                    if token is None and auth.lower().startswith("bearer "):
+                        token = auth[7:]
+                    if token is None or not key_matches(token, settings.api_key):
                         raise ServiceError(Code.UNAUTHENTICATED,
                                            "authorization: missing or wrong API key")
                     request.state.owner = owner_of(token)
@@ -112,6 +113,10 @@ def create_app(engine: Engine) -> FastAPI:
         try:
             data = json.loads(raw or b"{}")
         except (json.JSONDecodeError, UnicodeDecodeError) as e:
+            raise invalid("body", f"not valid JSON: {e}") from None
+        except RecursionError:
+            raise invalid("body", "not valid JSON: nested too deeply") from None
+        except ValueError as e:              # e.g. an integer of more than 4300 digits
             raise invalid("body", f"not valid JSON: {e}") from None
         try:
             return model.model_validate(data), None

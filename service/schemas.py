@@ -59,7 +59,9 @@ class TextJSON(_Model):
 
 
 class StepJSON(_Model):
-    frame_index: int = Field(description="strictly increasing per session")
+    # strict: JSON true / "2" are not frame indices; bounded to the int64 of the wire
+    frame_index: int = Field(strict=True, ge=-(2 ** 63), le=2 ** 63 - 1,
+                             description="strictly increasing per session")
     timestamp: float = Field(0.0, description="seconds, client clock")
     speed: float = Field(description="m/s, finite, >= 0")
     cameras: dict[str, ImageJSON] = Field(description="exactly the views of GET /v1/model: "

@@ -8,6 +8,7 @@ rejected with ABORTED rather than interleaved.
 from __future__ import annotations
 
 import hashlib
+import hmac
 import secrets
 import threading
 import time
@@ -17,6 +18,13 @@ from vldrive.control import Controller
 from vldrive.state import SessionState
 
 from .errors import Code, ServiceError
+
+
+def key_matches(token: str, key: str) -> bool:
+    """Constant-time comparison of a presented API key with the server's, as UTF-8 bytes
+    (``hmac.compare_digest`` refuses non-ASCII str: a non-ASCII key answered 500)."""
+    return hmac.compare_digest(token.encode("utf-8", "surrogateescape"),
+                               key.encode("utf-8", "surrogateescape"))
 
 
 def owner_of(api_key: str | None) -> str | None:

@@ -204,6 +204,12 @@ def _bad_frames():
         ("lidar 3e38", setk("lidar", base64.b64encode(huge_lidar.tobytes()).decode()),
          "lidar: value out of range in point 2 (|x|, |y|, |z|, |intensity| must be <= 1000)"),
         ("empty instruction", setk("instruction", "   "), "instruction: must not be empty"),
+        ("frame_index bool", setk("frame_index", True),
+         "frame_index: Input should be a valid integer"),
+        ("frame_index string", setk("frame_index", "3"),
+         "frame_index: Input should be a valid integer"),
+        ("frame_index 2^63", setk("frame_index", 2 ** 63),
+         "frame_index: Input should be less than or equal to 9223372036854775807"),
         ("huge instruction", setk("instruction", "a" * 100_000),
          "instruction: too long (100000 characters; 128 tokens are at most 2688 characters)"),
         ("long instruction", setk("instruction", "turn left " * 200),
@@ -234,6 +240,18 @@ def test_bad_frames_422_naming_field_state_untouched(client, name, mutate, messa
     a = client.post(f"/v1/sessions/{sid}/steps", json=json_step(3)).json()
     b = client.post(f"/v1/sessions/{ctl}/steps", json=json_step(3)).json()
     assert outcome_key(a) == outcome_key(b)
+
+
+@pytest.mark.parametrize("raw,message", [
+    (b"[" * 100_000, "body: not valid JSON: nested too deeply"),
+    (b'{"frame_index": ' + b"9" * 5000 + b"}", "body: not valid JSON: Exceeds the limit"),
+])
+def test_hostile_json_bodies_422(client, raw, message):
+    sid = open_session(client)
+    r = client.post(f"/v1/sessions/{sid}/steps", content=raw,
+                    headers={"content-type": "application/json"})
+    _err(r, 422, "INVALID_ARGUMENT", lambda m: m.startswith(message))
+    assert client.get(f"/v1/sessions/{sid}").json()["frames_seen"] == 0
 
 
 def test_non_utf8_over_protobuf_names_field(client):
@@ -295,6 +313,10 @@ def test_api_key_and_ownership():
         _err(c.post("/v1/sessions", json={}, headers={"authorization": "Bearer nope"}), 401,
              "UNAUTHENTICATED", "authorization: missing or wrong API key")
         assert c.get("/livez").status_code == 200 and c.get("/readyz").status_code == 200
+        # a non-ASCII key is a wrong key, not a 500; X-API-Key works as over gRPC
+        _err(c.post("/v1/sessions", json={}, headers={"authorization": "Bearer s3crét".encode()}),
+             401, "UNAUTHENTICATED", "authorization: missing or wrong API key")
+        assert c.post("/v1/sessions", json={}, headers={"x-api-key": "s3cret"}).status_code == 201
         ok = {"authorization": "Bearer s3cret"}
         r = c.post("/v1/sessions", json={"instruction": INSTR}, headers=ok)
         assert r.status_code == 201
