@@ -458,7 +458,8 @@ def model_info(engine: Engine) -> dict:
     return {
         "preset": m.cfg.name,
         "dtype": "bf16" if m.dtype == torch.bfloat16 else "fp32",
-        "checkpoint": s.checkpoint,
+        # the checkpoint's name, not the server's filesystem path
+        "checkpoint": os.path.basename(os.path.normpath(s.checkpoint)) if s.checkpoint else None,
         "parameters": sum(p.numel() for p in m.parameters()),
         "sensor_spec": sensor_spec(m.cfg),
         "limits": {

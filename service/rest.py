@@ -95,10 +95,16 @@ def create_app(engine: Engine) -> FastAPI:
     async def body(request: Request, model, message):
         """→ (pydantic model or None, protobuf message or None) from either body format.
         Parsing (JSON, base64, validation: ~2 ms for a frame) runs off the event loop."""
-        raw = await request.body()
-        if len(raw) > settings.max_body_bytes:
-            raise ServiceError(Code.PAYLOAD_TOO_LARGE, f"body: {len(raw)} bytes exceed the "
-                                                       f"limit of {settings.max_body_bytes}")
+        # read incrementally and stop at the limit: a chunked body carries no Content-Length
+        # for the guard to check, and reading 400 MB whole before refusing it costs 400 MB
+        chunks, n = [], 0
+        async for chunk in request.stream():
+            n += len(chunk)
+            if n > settings.max_body_bytes:
+                raise ServiceError(Code.PAYLOAD_TOO_LARGE, f"body: more than "
+                                   f"{settings.max_body_bytes} bytes (the limit)")
+            chunks.append(chunk)
+        raw = b"".join(chunks)
         proto = request.headers.get("content-type", "").startswith(PROTO)
         return await run_in_threadpool(parse_body, raw, proto, model, message)
 

@@ -53,7 +53,7 @@ def test_make_serve_ready_within_60s_and_drains_on_sigterm():
         status, model = get(f"http://localhost:{http}/v1/model")
         assert status == 200 and model["preset"] == "vldrive-mini"
         # the committed default model, not random weights
-        assert model["checkpoint"] == os.path.join(str(ROOT), "checkpoints", "vldrive-mini")
+        assert model["checkpoint"] == "vldrive-mini"          # its name, not the server's path
         with grpc.insecure_channel(f"127.0.0.1:{grpc_port}") as ch:
             h = health_pb2_grpc.HealthStub(ch).Check(health_pb2.HealthCheckRequest(service=""),
                                                      timeout=5)

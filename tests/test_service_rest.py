@@ -494,3 +494,21 @@ def test_metrics_openapi_model(client):
     assert info["preset"] == "vldrive-tiny"
     assert set(info["sensor_spec"]["cameras"]) == {"front", "left", "right", "rear"}
     assert info["sensor_spec"]["cameras"]["front"]["width"] == 200
+
+
+def test_chunked_body_over_the_limit_413():
+    eng = make_engine(max_body_bytes=200_000)
+    try:
+        c = TestClient(create_app(eng))
+        sid = open_session(c)
+
+        def chunks():                   # no Content-Length: the guard cannot see the size
+            for _ in range(10):
+                yield b" " * 100_000
+        r = c.post(f"/v1/sessions/{sid}/steps", content=chunks(),
+                   headers={"content-type": "application/json"})
+        assert "content-length" not in {k.lower() for k in r.request.headers}
+        _err(r, 413, "PAYLOAD_TOO_LARGE", "body: more than 200000 bytes (the limit)")
+        assert c.get(f"/v1/sessions/{sid}").json()["frames_seen"] == 0
+    finally:
+        eng.stop()
