@@ -119,12 +119,16 @@ class Engine:
         self._inflight = 0                   # jobs taken off the queue, not yet finished
         self.ready = threading.Event()
         self._threads: list[threading.Thread] = []
+        self._stopped = threading.Event()
         self.worker_batches = [0] * settings.resolved_workers()     # batches each worker has run
         self._warm = threading.Barrier(settings.resolved_workers())
         self.max_text_tokens = model.cfg.lm.max_text_tokens
 
     # ------------------------------------------------------------------ lifecycle
     def start(self) -> "Engine":
+        t = threading.Thread(target=self._reap, name="vldrive-reaper", daemon=True)
+        t.start()
+        self._threads.append(t)
         for i in range(self.settings.resolved_workers()):
             t = threading.Thread(target=self._run, args=(i,), name=f"vldrive-engine-{i}",
                                  daemon=True)
@@ -132,7 +136,15 @@ class Engine:
             self._threads.append(t)
         return self
 
+    def _reap(self) -> None:
+        """Expire idle sessions on time, not only when another request happens to sweep."""
+        period = min(1.0, max(0.05, self.settings.session_ttl_s / 4))
+        while not self._stopped.wait(period):
+            if self.store.sweep():
+                self.metrics.live_sessions.set(len(self.store))
+
     def stop(self, timeout: float = 10.0) -> None:
+        self._stopped.set()
         with self._cond:
             self._stop = True
             self._cond.notify_all()

@@ -59,3 +59,20 @@ def test_batch_stops_waiting_once_every_session_is_in():
         assert eng.metrics.queue_ms._sum.get() / 6 < 2500      # never the full 5 s wait
     finally:
         eng.stop()
+
+
+def test_idle_sessions_expire_without_further_requests():
+    import time
+    eng = make_engine(session_ttl_s=0.3)
+    try:
+        for _ in range(2):
+            eng.create_session(None, instruction="Follow the road.")
+        assert len(eng.store) == 2
+        for _ in range(60):                      # bounded: ≤ 3 s
+            if len(eng.store) == 0:
+                break
+            time.sleep(0.05)
+        assert len(eng.store) == 0
+        assert "vldrive_live_sessions 0.0" in eng.metrics.render().decode()
+    finally:
+        eng.stop()
