@@ -191,15 +191,24 @@ class Engine:
                           f"must be between 1 and {st.max_lm_frame_stride}, got {s}")
         return w, s
 
+    def _check_room_locked(self) -> None:
+        if self._stop:
+            raise ServiceError(Code.UNAVAILABLE, "server: shutting down")
+        if len(self._queue) >= self.settings.queue_size:
+            self.metrics.rejections.labels("queue_full").inc()
+            raise ServiceError(Code.RESOURCE_EXHAUSTED,
+                               f"queue: full ({self.settings.queue_size} pending steps)",
+                               retry_after_s=max(0.05, self.settings.max_wait_ms / 1000))
+
+    def check_room(self) -> None:
+        """The cheap queue check, for a transport to make before it reads and decodes a
+        body (the check at submission stays: the queue may fill in between)."""
+        with self._cond:
+            self._check_room_locked()
+
     def _submit(self, job) -> Future:
         with self._cond:
-            if self._stop:
-                raise ServiceError(Code.UNAVAILABLE, "server: shutting down")
-            if len(self._queue) >= self.settings.queue_size:
-                self.metrics.rejections.labels("queue_full").inc()
-                raise ServiceError(Code.RESOURCE_EXHAUSTED,
-                                   f"queue: full ({self.settings.queue_size} pending steps)",
-                                   retry_after_s=max(0.05, self.settings.max_wait_ms / 1000))
+            self._check_room_locked()
             job_enq = self.clock()
             if isinstance(job, _StepJob):
                 job.enqueued = job_enq
@@ -229,7 +238,12 @@ class Engine:
                            w, s, seed=int.from_bytes(sid.encode()[:8], "little"),
                            created=now, last_used=now, busy=True)
 
-        sess = self.store.add(make)
+        try:
+            sess = self.store.add(make)
+        except ServiceError as e:
+            if e.code == Code.RESOURCE_EXHAUSTED:
+                self.metrics.rejections.labels("session_limit").inc()
+            raise
         self.metrics.live_sessions.set(len(self.store))
         try:
             self._submit(_TextJob(sess, "instruction", text, ids)).result()

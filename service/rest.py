@@ -6,6 +6,7 @@ messages (answers then come back as protobuf too), so frames need not be inflate
 from __future__ import annotations
 
 import asyncio
+import logging
 import json
 
 from fastapi import FastAPI, Request
@@ -25,6 +26,7 @@ from .schemas import (CloseJSON, CreateSessionJSON, ErrorJSON, SessionJSON, Step
                       StepResponseJSON, TextJSON)
 from .sessions import key_matches, owner_of
 
+log = logging.getLogger("vldrive.rest")
 PROTO = "application/x-protobuf"
 _ERRORS = {s: {"model": ErrorJSON} for s in (401, 404, 409, 413, 422, 429, 503, 504)}
 
@@ -74,6 +76,9 @@ def create_app(engine: Engine) -> FastAPI:
             response = await call_next(request)
         except ServiceError as e:
             response = _error_response(e)
+        except Exception:                        # a bug: still an answer, and still counted
+            log.exception("unhandled error on %s", path)
+            response = _error_response(ServiceError(Code.INTERNAL, "internal error"))
         route = request.scope.get("route")
         name = getattr(route, "path", "unmatched")
         if name not in ("/metrics",):
@@ -82,8 +87,7 @@ def create_app(engine: Engine) -> FastAPI:
 
     @app.exception_handler(ServiceError)
     async def service_error(_request: Request, e: ServiceError):
-        if e.code == Code.RESOURCE_EXHAUSTED:
-            metrics.rejections.labels("resource_exhausted").inc()
+        # (rejections are counted once, where they are decided: engine and session store)
         return _error_response(e)
 
     @app.exception_handler(RequestValidationError)
@@ -211,6 +215,7 @@ def create_app(engine: Engine) -> FastAPI:
                                      "description": "vldrive.v1.StepRequest"}}},
                   "required": True}})
     async def step(session_id: str, request: Request):
+        engine.check_room()                      # a full queue refuses before the body is read
         j, m = await body(request, StepJSON, pb.StepRequest)
         def submit():
             inp = wire.step_input(m) if m is not None else j.to_input()

@@ -410,6 +410,9 @@ def test_full_queue_429():
         for i, r in results.items():            # a refused step left its session untouched
             fs = c.get(f"/v1/sessions/{sids[i]}").json()["frames_seen"]
             assert fs == (1 if r.status_code == 200 else 0)
+        text = c.get("/metrics").text                # each refusal counted once
+        assert f'vldrive_rejections_total{{reason="queue_full"}} {codes.count(429)}.0' in text
+        assert "resource_exhausted" not in text
     finally:
         eng.stop()
 
@@ -494,6 +497,18 @@ def test_metrics_openapi_model(client):
     assert info["preset"] == "vldrive-tiny"
     assert set(info["sensor_spec"]["cameras"]) == {"front", "left", "right", "rear"}
     assert info["sensor_spec"]["cameras"]["front"]["width"] == 200
+
+
+def test_unhandled_error_is_a_counted_500(client, monkeypatch):
+    eng = client.app.state.engine
+
+    def broken(*a, **k):
+        raise RuntimeError("boom")
+    monkeypatch.setattr(eng, "get_session", broken)
+    r = client.get("/v1/sessions/whatever")
+    _err(r, 500, "INTERNAL", "internal error")
+    assert ('vldrive_requests_total{code="500",route="/v1/sessions/{session_id}",'
+            'transport="rest"} 1.0') in client.get("/metrics").text
 
 
 def test_chunked_body_over_the_limit_413():
