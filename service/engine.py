@@ -15,6 +15,7 @@ carry a larger frame index either way.
 """
 from __future__ import annotations
 
+import hashlib
 import logging
 import os
 import threading
@@ -37,6 +38,12 @@ from .sessions import Session, SessionStore
 from .settings import ServerSettings
 
 log = logging.getLogger("vldrive.engine")
+
+
+def log_id(session_id: str) -> str:
+    """What logs show of a session id: a digest. The id itself lets whoever holds it (and
+    the API key) step the session, so it stays out of log files."""
+    return "s-" + hashlib.sha256(session_id.encode()).hexdigest()[:12]
 
 
 @dataclass
@@ -254,7 +261,7 @@ class Engine:
             raise
         self.store.release(sess)
         log.info("session created id=%s vehicle=%r window=%d stride=%d instruction=%r",
-                 sess.id, vehicle_id, w, s, text)
+                 log_id(sess.id), vehicle_id, w, s, text)
         return sess.summary(self.clock())
 
     def get_session(self, session_id: str, owner: str | None) -> dict:
@@ -263,7 +270,7 @@ class Engine:
     def close_session(self, session_id: str, owner: str | None) -> dict:
         s = self.store.close(session_id, owner)
         self.metrics.live_sessions.set(len(self.store))
-        log.info("session closed id=%s frames=%d", s.id, s.state.frames_seen)
+        log.info("session closed id=%s frames=%d", log_id(s.id), s.state.frames_seen)
         return {"session_id": s.id, "closed": True}
 
     def _text_op(self, session_id: str, owner: str | None, kind: str, raw) -> dict:
@@ -274,7 +281,7 @@ class Engine:
             self._submit(_TextJob(sess, kind, text, ids)).result()
         finally:
             self.store.release(sess)
-        log.info("session %s id=%s text=%r", kind, sess.id, text)
+        log.info("session %s id=%s text=%r", kind, log_id(sess.id), text)
         return sess.summary(self.clock())
 
     def set_instruction(self, session_id: str, owner: str | None, instruction) -> dict:
@@ -471,7 +478,7 @@ class Engine:
                 r.kept_tokens, r.committed, len(live), round(queue_ms, 3), round(model_ms, 3),
                 round(total_ms, 3))
             log.debug("step session=%s frame=%d kept=%d steer=%.3f throttle=%.3f brake=%d "
-                      "batch=%d queue_ms=%.1f model_ms=%.1f", s.id, j.frame_index,
+                      "batch=%d queue_ms=%.1f model_ms=%.1f", log_id(s.id), j.frame_index,
                       r.kept_tokens, c.steer, c.throttle, c.brake, len(live), queue_ms, model_ms)
             j.future.set_result(out)
 

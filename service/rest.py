@@ -99,6 +99,10 @@ def create_app(engine: Engine) -> FastAPI:
     async def body(request: Request, model, message):
         """→ (pydantic model or None, protobuf message or None) from either body format.
         Parsing (JSON, base64, validation: ~2 ms for a frame) runs off the event loop."""
+        ctype = request.headers.get("content-type", "")
+        proto = ctype.startswith(PROTO)
+        if ctype and not proto and ctype.split(";")[0].strip().lower() != "application/json":
+            raise invalid("content-type", f"must be application/json or {PROTO}, got {ctype!r}")
         # read incrementally and stop at the limit: a chunked body carries no Content-Length
         # for the guard to check, and reading 400 MB whole before refusing it costs 400 MB
         chunks, n = [], 0
@@ -109,7 +113,6 @@ def create_app(engine: Engine) -> FastAPI:
                                    f"{settings.max_body_bytes} bytes (the limit)")
             chunks.append(chunk)
         raw = b"".join(chunks)
-        proto = request.headers.get("content-type", "").startswith(PROTO)
         return await run_in_threadpool(parse_body, raw, proto, model, message)
 
     def parse_body(raw: bytes, proto: bool, model, message):

@@ -511,6 +511,23 @@ def test_unhandled_error_is_a_counted_500(client, monkeypatch):
             'transport="rest"} 1.0') in client.get("/metrics").text
 
 
+def test_body_of_another_media_type_422(client):
+    sid = open_session(client)
+    r = client.post(f"/v1/sessions/{sid}/steps", content=json.dumps(json_step(0)),
+                    headers={"content-type": "text/plain"})
+    _err(r, 422, "INVALID_ARGUMENT", "content-type: must be application/json or "
+                                     "application/x-protobuf, got 'text/plain'")
+    assert client.get(f"/v1/sessions/{sid}").json()["frames_seen"] == 0
+
+
+def test_session_ids_stay_out_of_the_logs(client, caplog):
+    import logging
+    with caplog.at_level(logging.INFO, logger="vldrive.engine"):
+        sid = open_session(client)
+        client.delete(f"/v1/sessions/{sid}")
+    assert caplog.records and sid not in caplog.text
+
+
 def test_chunked_body_over_the_limit_413():
     eng = make_engine(max_body_bytes=200_000)
     try:
