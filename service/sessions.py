@@ -20,11 +20,17 @@ from vldrive.state import SessionState
 from .errors import Code, ServiceError
 
 
-def key_matches(token: str, key: str) -> bool:
-    """Constant-time comparison of a presented API key with the server's, as UTF-8 bytes
-    (``hmac.compare_digest`` refuses non-ASCII str: a non-ASCII key answered 500)."""
-    return hmac.compare_digest(token.encode("utf-8", "surrogateescape"),
-                               key.encode("utf-8", "surrogateescape"))
+def key_matches(token: str, keys: str) -> bool:
+    """Is the presented API key one of the server's? ``keys``: one key, or several separated
+    by commas — one per client, each its own owner: a client sees only its own sessions.
+    Constant time per key, compared as UTF-8 bytes (``hmac.compare_digest`` refuses non-ASCII
+    str: a non-ASCII key answered 500)."""
+    t = token.encode("utf-8", "surrogateescape")
+    hit = False
+    for k in keys.split(","):
+        k = k.strip()
+        hit |= bool(k) and hmac.compare_digest(t, k.encode("utf-8", "surrogateescape"))
+    return hit
 
 
 def owner_of(api_key: str | None) -> str | None:

@@ -17,7 +17,9 @@ class ServerSettings:
     host: str = "127.0.0.1"
     http_port: int = 8000
     grpc_port: int = 50051               # 0 disables gRPC
-    api_key: str | None = None           # bearer token / gRPC metadata; unset = open
+    # bearer token / X-API-Key / gRPC metadata; unset = open. Several keys separated by commas:
+    # one per client, each the owner of the sessions it opens (others get 404 for them)
+    api_key: str | None = None
     max_sessions: int = 256
     session_ttl_s: float = 300.0
     max_batch: int = 32

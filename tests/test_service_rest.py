@@ -304,6 +304,24 @@ def test_concurrent_step_on_one_session_409_aborted():
         eng.stop()
 
 
+def test_one_key_per_client_each_owns_its_sessions():
+    eng = make_engine(api_key="alpha, beta")
+    try:
+        c = TestClient(create_app(eng))
+        a, b = {"authorization": "Bearer alpha"}, {"x-api-key": "beta"}
+        sid = c.post("/v1/sessions", json={"instruction": INSTR}, headers=a).json()["session_id"]
+        assert c.get(f"/v1/sessions/{sid}", headers=a).status_code == 200
+        _err(c.get(f"/v1/sessions/{sid}", headers=b), 404, "NOT_FOUND",
+             f"session_id: no session {sid!r}")
+        _err(c.post(f"/v1/sessions/{sid}/steps", json=json_step(0), headers=b), 404,
+             "NOT_FOUND", f"session_id: no session {sid!r}")
+        for bad in ("alpha, beta", "", "gamma", "alph"):
+            _err(c.get(f"/v1/sessions/{sid}", headers={"x-api-key": bad}), 401,
+                 "UNAUTHENTICATED", "authorization: missing or wrong API key")
+    finally:
+        eng.stop()
+
+
 def test_api_key_and_ownership():
     eng = make_engine(api_key="s3cret")
     try:
