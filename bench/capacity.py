@@ -36,7 +36,6 @@ import json
 import math
 import os
 import platform
-import signal
 import socket
 import subprocess
 import sys
@@ -49,6 +48,7 @@ sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "bench"))
 
 import numpy as np  # noqa: E402
+from procs import terminate  # noqa: E402
 
 P99_LIMIT_MS = 100.0
 MIN_ANSWERED = 0.98
@@ -116,13 +116,8 @@ class Server:
         raise RuntimeError(f"server {self.cfg.name} not ready after {timeout:.0f} s")
 
     def stop(self) -> None:
-        if self.proc and self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGTERM)
-            try:
-                self.proc.wait(30)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait(10)
+        if self.proc:
+            terminate(self.proc)
         self._log.close()
 
     def tail(self, n: int = 3000) -> str:

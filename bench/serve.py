@@ -33,7 +33,6 @@ import json
 import os
 import platform
 import resource
-import signal
 import socket
 import statistics
 import subprocess
@@ -48,6 +47,9 @@ if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
 import numpy as np  # noqa: E402
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from procs import terminate  # noqa: E402
 
 PRESET = "vldrive-small"
 INSTRUCTION = "Turn left at the next intersection."
@@ -304,12 +306,7 @@ class Server:
             return
         if self.proc.poll() is None:
             t0 = time.monotonic()
-            self.proc.send_signal(signal.SIGTERM)
-            try:
-                self.proc.wait(30)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait(10)
+            terminate(self.proc)
             self.stop_s = time.monotonic() - t0
         self.exit_code = self.proc.returncode
         self._log.close()
