@@ -54,7 +54,7 @@ RUN if ! python -c "import grpc_tools" 2>/dev/null; then \
 RUN pip install --no-deps --force-reinstall . \
  && pip check \
  && cd / \
- && python -c "import vldrive.cli, vldrive.v1.policy_pb2, vldrive.v1.policy_pb2_grpc, service.server" \
+ && python -c "import apps.cli, wire.v1.policy_pb2, wire.v1.policy_pb2_grpc, service.server" \
  && find /opt/venv -name '__pycache__' -type d -prune -exec rm -rf {} +
 
 # ---------------------------------------------------------------------------------------------

@@ -12,8 +12,8 @@ $(STAMP): pyproject.toml protos/vldrive/v1/policy.proto
 	# the CPU torch build lies on disk; any other spec would pull a multi-GB CUDA build
 	$(VPY) -m pip install -q torch==2.13.0
 	$(VPY) -m pip install -q -e '.[test]'
-	# gRPC code generation: protos/vldrive/v1/policy.proto → vldrive/v1/policy_pb2*.py
-	$(VPY) -c 'from vldrive.v1 import generate; generate()'
+	# gRPC code generation: protos/vldrive/v1/policy.proto → wire/v1/policy_pb2*.py
+	$(VPY) -c 'from wire.v1 import generate; generate()'
 	touch $(STAMP)
 
 setup: $(STAMP)
@@ -23,7 +23,7 @@ GRPC_PORT ?= 50051
 
 # The policy server (REST on HTTP_PORT, gRPC on GRPC_PORT) on the default model.
 serve: $(STAMP)
-	$(VPY) -m vldrive.cli serve --http-port $(HTTP_PORT) --grpc-port $(GRPC_PORT)
+	$(VPY) -m apps.cli serve --http-port $(HTTP_PORT) --grpc-port $(GRPC_PORT)
 
 test: $(STAMP)
 	@scripts/ensure-test-tools.sh
@@ -38,7 +38,7 @@ $(MODEL): | $(STAMP)
 
 # Closed-loop evaluation of the default model on the tiny split (bench/results/closed_loop.md)
 eval: $(STAMP)
-	$(VPY) -m vldrive.cli eval --split tiny
+	$(VPY) -m apps.cli eval --split tiny
 
 bench: $(STAMP)
 	$(VPY) bench/model_step.py

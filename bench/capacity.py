@@ -90,7 +90,7 @@ class Server:
     def start(self, timeout: float = 600.0) -> float:
         import grpc
         from grpc_health.v1 import health_pb2, health_pb2_grpc
-        args = [sys.executable, "-m", "vldrive.cli", "serve", "--grpc-port", str(self.grpc_port),
+        args = [sys.executable, "-m", "apps.cli", "serve", "--grpc-port", str(self.grpc_port),
                 "--http-port", str(self.http_port), "--log-level", "warning",
                 "--max-sessions", "1024", "--queue-size", "1024", *self.cfg.args]
         env = {**os.environ, **self.cfg.env}
@@ -165,7 +165,7 @@ def build_frames(spec: dict, n: int, points: int) -> list[bytes]:
 async def run_load(target: str, frames: list[bytes], n_vehicles: int, duration_s: float,
                    warmup_s: float, server_pid: int, instruction: str) -> StepStats:
     import grpc
-    from vldrive.v1 import policy_pb2 as pb
+    from wire.v1 import policy_pb2 as pb
     opts = [("grpc.max_send_message_length", 64 << 20),
             ("grpc.max_receive_message_length", 64 << 20)]
     async with grpc.aio.insecure_channel(target, options=opts) as ch:
@@ -236,7 +236,7 @@ async def run_load(target: str, frames: list[bytes], n_vehicles: int, duration_s
 
 def model_spec(target: str) -> dict:
     import grpc
-    from vldrive.v1 import policy_pb2 as pb
+    from wire.v1 import policy_pb2 as pb
     with grpc.insecure_channel(target) as ch:
         m = ch.unary_unary("/vldrive.v1.Policy/GetModel",
                            request_serializer=pb.GetModelRequest.SerializeToString,

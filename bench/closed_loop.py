@@ -1,6 +1,6 @@
 """Closed-loop evaluation of a checkpoint → bench/results/closed_loop.{md,json}.
 
-Runs `vldrive.evaluate.evaluate` (the held-out route suite, expert ceiling, model, empty-
+Runs `apps.evaluate.evaluate` (the held-out route suite, expert ceiling, model, empty-
 instruction floor) for each requested split and suite seed, prints the paper-shaped table per
 seed and writes them, with the exact commands that reproduce each, to the results file.
 
@@ -17,7 +17,7 @@ import time
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 
-from vldrive.evaluate import evaluate, format_table  # noqa: E402
+from apps.evaluate import evaluate, format_table  # noqa: E402
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 

@@ -36,8 +36,8 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 from PIL import Image  # noqa: E402
 
-from service import codec as C  # noqa: E402
-from service.codec import (FrameInput, ImageInput, SensorCodec, encode_jpeg,  # noqa: E402
+from vldrive import sensors  # noqa: E402
+from vldrive.sensors import (FrameInput, ImageInput, SensorCodec, encode_jpeg,  # noqa: E402
                            lidar_bytes)
 from vldrive.config import CAMERA_VIEWS, VLDriveConfig  # noqa: E402
 
@@ -76,13 +76,13 @@ class BaselineCodec(SensorCodec):
             data = b""
         n_bytes = len(data)
         if n_bytes % 16:
-            raise C.invalid("lidar", f"{n_bytes} bytes is not a multiple of 16 "
+            raise sensors.invalid("lidar", f"{n_bytes} bytes is not a multiple of 16 "
                                      "(float32 x, y, z, intensity)")
         pts = np.frombuffer(data, dtype="<f4").reshape(-1, 4)
         finite = np.isfinite(pts)
         if not finite.all():
             bad = int(np.flatnonzero(~finite.all(axis=1))[0])
-            raise C.invalid("lidar", f"non-finite value in point {bad}")
+            raise sensors.invalid("lidar", f"non-finite value in point {bad}")
         return pts
 
     def _filter_lidar(self, pts, seed):
@@ -173,10 +173,10 @@ def stages(codec: SensorCodec, frames, iters: int) -> dict:
         t("JPEG decode front 400×300", op["front"].load)
         t("JPEG decode sides 3×200×150",
           lambda: [op[v].load() for v in ("left", "right", "rear")])
-        a = t("resize + crop front", C._resize_crop, op["front"], codec.front_resize_wh,
+        a = t("resize + crop front", sensors._resize_crop, op["front"], codec.front_resize_wh,
               codec.front_box)
         s = t("resize + crop sides ×3", lambda: [
-            C._resize_crop(op[v], codec.side_resize_wh, codec.side_box)
+            sensors._resize_crop(op[v], codec.side_resize_wh, codec.side_box)
             for v in ("left", "right", "rear")])
         c = t("centre crop", lambda: np.asarray(op["front"].crop(codec.center_box)))
         t("LiDAR ego filter", codec._filter_lidar, pts, i)

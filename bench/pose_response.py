@@ -44,7 +44,7 @@ def _poses():
 def measure(checkpoint: str) -> dict:
     from sim.client import Client
     from sim.drive import VehicleSim
-    from vldrive.evaluate import InProcessServer
+    from apps.evaluate import InProcessServer
 
     rows = []
     with InProcessServer(checkpoint, "grpc", threads=2).start() as srv:

@@ -131,7 +131,7 @@ def make_arrays(spec: dict, t: int):
 
 def make_frames(spec: dict) -> list[dict]:
     """→ [{"cameras": {view: jpeg bytes}, "lidar": bytes}] × N_FRAMES."""
-    from service.codec import encode_jpeg, lidar_bytes
+    from vldrive.sensors import encode_jpeg, lidar_bytes
     out = []
     for t in range(N_FRAMES):
         cams, pts = make_arrays(spec, t)
@@ -141,13 +141,13 @@ def make_frames(spec: dict) -> list[dict]:
 
 
 def frame_input(fr: dict, speed: float = 3.0):
-    from service.codec import FrameInput, ImageInput
+    from vldrive.sensors import FrameInput, ImageInput
     return FrameInput(cameras={v: ImageInput(encoded=b) for v, b in fr["cameras"].items()},
                       lidar=fr["lidar"], speed=speed)
 
 
 def proto_msgs(frames: list[dict], session_id: str):
-    from vldrive.v1 import policy_pb2 as pb
+    from wire.v1 import policy_pb2 as pb
     msgs = []
     for fr in frames:
         m = pb.StepRequest(session_id=session_id, speed=3.0, lidar=fr["lidar"])
@@ -169,14 +169,14 @@ def model_only(out_path: str, dtypes: list[str], spec_json: str) -> None:
     """Runs in a child process: in-process ceiling, decode and parse costs."""
     import torch
 
-    from service import wire
-    from service.codec import SensorCodec
+    from service import pbconvert
+    from vldrive.sensors import SensorCodec
     from service.schemas import StepJSON
     from vldrive.checkpoint import parse_dtype
     from vldrive.config import VLDriveConfig
     from vldrive.model import VLDrive
     from vldrive.tokenizer import default_tokenizer
-    from vldrive.v1 import policy_pb2 as pb
+    from wire.v1 import policy_pb2 as pb
 
     torch.set_num_threads(2)
     spec = json.loads(spec_json)
@@ -215,7 +215,7 @@ def model_only(out_path: str, dtypes: list[str], spec_json: str) -> None:
     def parse_proto(b):
         m = pb.StepRequest()
         m.ParseFromString(b)
-        return wire.step_input(m)
+        return pbconvert.step_input(m)
 
     for name, fn, bodies in (("parse_json_ms", parse_json, jbytes),
                              ("parse_proto_ms", parse_proto, pbytes)):
@@ -268,7 +268,7 @@ class Server:
     def __init__(self, name: str, max_batch: int, max_wait_ms: float, dtype: str, logdir: str):
         self.name = name
         self.http_port, self.grpc_port = free_port(), free_port()
-        self.args = [sys.executable, "-m", "vldrive.cli", "serve", "--preset", PRESET,
+        self.args = [sys.executable, "-m", "apps.cli", "serve", "--preset", PRESET,
                      "--threads", "2", "--http-port", str(self.http_port),
                      "--grpc-port", str(self.grpc_port), "--max-batch", str(max_batch),
                      "--max-wait-ms", str(max_wait_ms), "--queue-size", "4096",
@@ -345,7 +345,7 @@ def rest_session(base: str) -> str:
 
 def client_rest(base, sid, frames_json, frames_pb, proto, stop, rec, max_frames=None):
     import httpx
-    from vldrive.v1 import policy_pb2 as pb
+    from wire.v1 import policy_pb2 as pb
     url = f"{base}/v1/sessions/{sid}/steps"
     headers = ({"content-type": PROTO, "accept": PROTO} if proto
                else {"content-type": "application/json"})
@@ -454,7 +454,7 @@ def run_cell(srv: Server, transport: str, sessions: int, frames: list[dict], fj:
     import grpc
     import httpx
 
-    from vldrive.v1 import policy_pb2_grpc as pb_grpc
+    from wire.v1 import policy_pb2_grpc as pb_grpc
 
     sids = [rest_session(srv.base) for _ in range(sessions)]
     rec = Recorder()
@@ -796,7 +796,7 @@ def main() -> int:
            f"p50 {mo['decode_ms']['p50']:.2f} ms, p90 {mo['decode_ms']['p90']:.2f} ms",
            f"- JSON body → `StepInput` (json.loads + pydantic + base64): "
            f"p50 {mo['parse_json_ms']['p50']:.2f} ms",
-           f"- protobuf body → `StepInput` (ParseFromString + wire.step_input): "
+           f"- protobuf body → `StepInput` (ParseFromString + pbconvert.step_input): "
            f"p50 {mo['parse_proto_ms']['p50']:.2f} ms", ""]
     md += ["## What limits it (computed from this run)", "", *limits(cells, mo), ""]
     errs = [(c["config"], c["transport"], c["sessions"], c["errors"], c["error_samples"])

@@ -21,15 +21,15 @@ start=$(date +%s)
 
 # 1. data: route seeds 0… (evaluation uses seeds >= 100000), DART-style steering noise
 for spec in intersection:30 roundabout:8 highway:4 racetrack:4; do
-  "$PY" -m vldrive.cli collect --out "$DATA" --scenarios "${spec%%:*}" --routes "${spec##*:}" \
+  "$PY" -m apps.cli collect --out "$DATA" --scenarios "${spec%%:*}" --routes "${spec##*:}" \
       --seed 0 --noise 1.5 --workers 2 --preset vldrive-mini
 done
 
 # 2. encoder pre-training (per frame, command-conditioned waypoints), seed 0
-"$PY" -m vldrive.cli train --recipe mini-encoder --data "$DATA" --out "$WORK/encoder" --seed 0
+"$PY" -m apps.cli train --recipe mini-encoder --data "$DATA" --out "$WORK/encoder" --seed 0
 
 # 3. CCDP + MEFA + LM + heads on clips, frozen encoder through the feature cache, seed 0
-"$PY" -m vldrive.cli train --recipe mini-lm --data "$DATA" --out "$WORK/lm" --seed 0 \
+"$PY" -m apps.cli train --recipe mini-lm --data "$DATA" --out "$WORK/lm" --seed 0 \
     --init "$WORK/encoder/model" --export "$OUT"
 
 cp "$WORK/lm/loss.png" "$OUT/loss-lm.png" 2>/dev/null || true

@@ -27,12 +27,13 @@ from dataclasses import dataclass, field
 import torch
 
 from vldrive.control import Controller
+from vldrive.errors import FieldError
 from vldrive.model import VLDrive
+from vldrive.sensors import FrameInput, SensorCodec
 from vldrive.synthetic import synthetic_sensors
 from vldrive.tokenizer import InstructionTokenizer
+from wire.errors import Code, ServiceError, invalid
 
-from .codec import FrameInput, SensorCodec
-from .errors import Code, ServiceError, invalid
 from .metrics import Metrics
 from .sessions import Session, SessionStore
 from .settings import ServerSettings
@@ -305,7 +306,10 @@ class Engine:
             base = len(instr[1]) if instr else sess.state.text.length
             notice = None if inp.notice is None else self._text(inp.notice, "notice", base)
             seed = (sess.seed * 1_000_003 + inp.frame_index) & 0xFFFFFFFF
-            frame = self.codec.decode(inp.frame, seed=seed)
+            try:
+                frame = self.codec.decode(inp.frame, seed=seed)
+            except FieldError as e:
+                raise ServiceError(Code.INVALID_ARGUMENT, e.message, field=e.field) from None
             deadline_ms = inp.deadline_ms if inp.deadline_ms > 0 else self.settings.deadline_ms
             job = _StepJob(sess, frame, float(inp.frame.speed), inp.frame_index, instr, notice,
                            received, received + deadline_ms / 1000.0)

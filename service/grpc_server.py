@@ -13,12 +13,12 @@ import grpc
 from grpc_health.v1 import health, health_pb2, health_pb2_grpc
 from grpc_reflection.v1alpha import reflection
 
-from vldrive.v1 import policy_pb2 as pb
-from vldrive.v1 import policy_pb2_grpc as pb_grpc
+from wire.v1 import policy_pb2 as pb
+from wire.v1 import policy_pb2_grpc as pb_grpc
 
-from . import wire
+from . import pbconvert
 from .engine import Engine, model_info
-from .errors import Code, ServiceError
+from wire.errors import Code, ServiceError
 from .sessions import key_matches, owner_of
 
 log = logging.getLogger("vldrive.grpc")
@@ -56,13 +56,13 @@ class PolicyServicer(pb_grpc.PolicyServicer):
 
     # -- unary
     def CreateSession(self, request, context):
-        return self._call("CreateSession", context, lambda owner: wire.session_msg(
+        return self._call("CreateSession", context, lambda owner: pbconvert.session_msg(
             self.engine.create_session(owner, request.vehicle_id, bytes(request.instruction),
                                        request.options.frame_window,
                                        request.options.lm_frame_stride)))
 
     def GetSession(self, request, context):
-        return self._call("GetSession", context, lambda owner: wire.session_msg(
+        return self._call("GetSession", context, lambda owner: pbconvert.session_msg(
             self.engine.get_session(request.session_id, owner)))
 
     def CloseSession(self, request, context):
@@ -70,22 +70,22 @@ class PolicyServicer(pb_grpc.PolicyServicer):
             **self.engine.close_session(request.session_id, owner)))
 
     def SetInstruction(self, request, context):
-        return self._call("SetInstruction", context, lambda owner: wire.session_msg(
+        return self._call("SetInstruction", context, lambda owner: pbconvert.session_msg(
             self.engine.set_instruction(request.session_id, owner, bytes(request.instruction))))
 
     def AddNotice(self, request, context):
-        return self._call("AddNotice", context, lambda owner: wire.session_msg(
+        return self._call("AddNotice", context, lambda owner: pbconvert.session_msg(
             self.engine.add_notice(request.session_id, owner, bytes(request.notice))))
 
     def Step(self, request, context):
         def run(owner):
-            fut = self.engine.step(request.session_id, owner, wire.step_input(request))
-            return wire.step_response(fut.result())
+            fut = self.engine.step(request.session_id, owner, pbconvert.step_input(request))
+            return pbconvert.step_response(fut.result())
         return self._call("Step", context, run)
 
     def GetModel(self, request, context):
         return self._call("GetModel", context,
-                          lambda owner: wire.model_info_msg(model_info(self.engine)))
+                          lambda owner: pbconvert.model_info_msg(model_info(self.engine)))
 
     # -- stream
     def Drive(self, request_iterator, context):
@@ -107,8 +107,8 @@ class PolicyServicer(pb_grpc.PolicyServicer):
                                                      message="session_id: one session per stream"))
                 continue
             try:
-                fut = self.engine.step(session_id, owner, wire.step_input(req))
-                out = wire.step_response(fut.result())
+                fut = self.engine.step(session_id, owner, pbconvert.step_input(req))
+                out = pbconvert.step_response(fut.result())
                 self.engine.metrics.requests.labels("grpc", "Drive", "OK").inc()
                 yield out
             except ServiceError as e:

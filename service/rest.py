@@ -16,11 +16,11 @@ from fastapi.responses import JSONResponse, Response
 from google.protobuf.message import DecodeError
 from pydantic import ValidationError
 
-from vldrive.v1 import policy_pb2 as pb
+from wire.v1 import policy_pb2 as pb
 
-from . import wire
+from . import pbconvert
 from .engine import Engine, model_info
-from .errors import Code, ServiceError, invalid
+from wire.errors import Code, ServiceError, invalid
 from .metrics import CONTENT_TYPE_LATEST
 from .schemas import (CloseJSON, CreateSessionJSON, ErrorJSON, SessionJSON, StepJSON,
                       StepResponseJSON, TextJSON)
@@ -159,7 +159,7 @@ def create_app(engine: Engine) -> FastAPI:
             args = (j.vehicle_id, j.instruction, j.options.frame_window,
                     j.options.lm_frame_stride)
         d = await run_in_threadpool(engine.create_session, request.state.owner, *args)
-        r = reply(request, d, wire.session_msg)
+        r = reply(request, d, pbconvert.session_msg)
         if isinstance(r, dict):
             return JSONResponse(r, status_code=201)
         r.status_code = 201
@@ -169,7 +169,7 @@ def create_app(engine: Engine) -> FastAPI:
              summary="Session state summary")
     async def get_session(session_id: str, request: Request):
         return reply(request, engine.get_session(session_id, request.state.owner),
-                     wire.session_msg)
+                     pbconvert.session_msg)
 
     @app.delete("/v1/sessions/{session_id}", response_model=CloseJSON, responses=_ERRORS,
                 summary="Close a session")
@@ -188,7 +188,7 @@ def create_app(engine: Engine) -> FastAPI:
                 raise invalid(kind, "field required")
         fn = engine.set_instruction if kind == "instruction" else engine.add_notice
         d = await run_in_threadpool(fn, session_id, request.state.owner, raw)
-        return reply(request, d, wire.session_msg)
+        return reply(request, d, pbconvert.session_msg)
 
     text_body = lambda name, msg: {"requestBody": {"content": {  # noqa: E731
         "application/json": {"schema": {"type": "object", "required": [name],
@@ -221,13 +221,13 @@ def create_app(engine: Engine) -> FastAPI:
         engine.check_room()                      # a full queue refuses before the body is read
         j, m = await body(request, StepJSON, pb.StepRequest)
         def submit():
-            inp = wire.step_input(m) if m is not None else j.to_input()
+            inp = pbconvert.step_input(m) if m is not None else j.to_input()
             return engine.step(session_id, request.state.owner, inp)
         fut = await run_in_threadpool(submit)
         # the step completes (or is dropped) as a whole even if this client goes away
         outcome = await asyncio.wrap_future(fut)
         if _wants_proto(request):
-            return Response(wire.step_response(outcome).SerializeToString(), media_type=PROTO)
+            return Response(pbconvert.step_response(outcome).SerializeToString(), media_type=PROTO)
         return outcome.to_dict()
 
     @app.get("/v1/model", summary="Preset, sensor spec and limits")

@@ -10,9 +10,9 @@ import binascii
 
 from pydantic import BaseModel, ConfigDict, Field
 
-from .codec import FrameInput, ImageInput
+from vldrive.sensors import FrameInput, ImageInput
 from .engine import StepInput
-from .errors import invalid
+from wire.errors import invalid
 
 
 def b64(value: str | None, field: str) -> bytes:

@@ -17,7 +17,7 @@ from dataclasses import dataclass, field
 from vldrive.control import Controller
 from vldrive.state import SessionState
 
-from .errors import Code, ServiceError
+from wire.errors import Code, ServiceError
 
 
 def key_matches(token: str, keys: str) -> bool:

@@ -124,9 +124,9 @@ def build_parser() -> argparse.ArgumentParser:
     dr.add_argument("--scenario", action="append", default=None,
                     help="scenario or group name (repeatable, comma list; default all)")
     dr.add_argument("--routes", type=_positive_int, default=1, help="routes per scenario")
-    dr.add_argument("--driver", choices=("model", "expert", "expert-controller"),
-                    default="model", help="model: the server drives; expert / "
-                    "expert-controller: the reference driver (no server needed)")
+    dr.add_argument("--driver", choices=("model", "expert"),
+                    default="model", help="model: the server drives; expert: the reference "
+                    "driver (no server needed)")
     dr.add_argument("--notices", action="store_true", help="send notices along the routes")
     dr.add_argument("--instructions", choices=("normal", "empty", "misleading"),
                     default="normal")

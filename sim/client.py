@@ -28,7 +28,7 @@ once; `patch_step_proto(body, session_id, frame_index)` / `patch_step_json(body,
 re-target it cheaply (no re-encoding of the sensors), and `step_raw` / `step_msg` /
 `DriveStream.send_msg` send it.
 
-No torch anywhere: this module needs numpy, pillow, httpx, grpcio and the generated `vldrive.v1`
+No torch anywhere: this module needs numpy, pillow, httpx, grpcio and the generated `wire.v1`
 stubs only.
 """
 from __future__ import annotations
@@ -49,8 +49,8 @@ import grpc
 import httpx
 import numpy as np
 
-from vldrive.v1 import policy_pb2 as pb
-from vldrive.v1 import policy_pb2_grpc as pb_grpc
+from wire.v1 import policy_pb2 as pb
+from wire.v1 import policy_pb2_grpc as pb_grpc
 
 __all__ = [
     "VLDriveError", "NotFound", "FailedPrecondition", "Aborted", "InvalidArgument",

@@ -51,7 +51,7 @@ from sim.expert import Expert, ExpertAction, to_model_frame
 from sim.scenarios import DT, SCENARIOS, expand, make_scenario
 from sim.scoring import RouteResult, RouteScorer, summarise
 from sim.sensors import Cameras, Lidar, WorldMap, camera_sizes, object_boxes
-from vldrive import instructions as I
+from wire import instructions as instruction_set
 
 try:                                   # the SDK's Frame (sim/client.py); a stand-in without it
     from sim.client import Frame
@@ -272,19 +272,19 @@ class VehicleSim:
             elif (self._mislead_plan and self._mislead_plan[0][0] <= s
                   and self._mislead_until is None and not initial):
                 _, iid = self._mislead_plan.pop(0)
-                ins = I.get(iid)
-                text = (I.render(iid, rng=self._rng, x=float(self._rng.uniform(20, 60)))
-                        if ins.args else I.render(iid, rng=self._rng))
+                ins = instruction_set.get(iid)
+                text = (instruction_set.render(iid, rng=self._rng, x=float(self._rng.uniform(20, 60)))
+                        if ins.args else instruction_set.render(iid, rng=self._rng))
                 self._mislead_until = self.step_index + MISLEAD_TICKS
                 self._say(text, iid, "misleading")
                 instr = text
         if self.notices_enabled:
             if self._notice_plan and self._notice_plan[0][0] <= s:
                 _, nid = self._notice_plan.pop(0)
-                notice = I.render(nid, rng=self._rng)
+                notice = instruction_set.render(nid, rng=self._rng)
             elif self._abrupt_stop_ahead() and \
                     self.step_index - self._last_dynamic_notice >= NOTICE_GAP:
-                notice = I.render(52, rng=self._rng)
+                notice = instruction_set.render(52, rng=self._rng)
             if notice is not None:
                 self._last_dynamic_notice = self.step_index
                 self.spoken.append({"step": self.step_index, "s": round(s, 2),
@@ -490,11 +490,8 @@ def _drive_model(client, sim: VehicleSim, max_steps: int | None) -> dict:
     return out
 
 
-def _drive_expert(sim: VehicleSim, max_steps: int | None, controller: bool) -> dict:
-    ctl = None
-    if controller:
-        from vldrive.control import Controller
-        ctl = Controller()
+def _drive_expert(sim: VehicleSim, max_steps: int | None, controller=None) -> dict:
+    ctl = controller        # anything with .step(waypoints, speed) → steer / throttle / brake
     while not sim.done:
         if max_steps is not None and sim.step_index >= max_steps:
             sim.stop("max_steps")
@@ -511,19 +508,23 @@ def _drive_expert(sim: VehicleSim, max_steps: int | None, controller: bool) -> d
 def run_routes(client, scenarios, routes: int = 1, seed: int = 0, driver: str = "model",
                instructions: str = "normal", report_dir: Path | str | None = None,
                progress: bool = True, max_steps: int | None = None, notices: bool = False,
-               sensor_spec: dict | None = None, route_m: float | None = None) -> DriveReport:
+               sensor_spec: dict | None = None, route_m: float | None = None,
+               controller_factory=None) -> DriveReport:
     """Drive ``routes`` routes (seeds ``seed``, ``seed+1``, …) of every scenario.
 
     ``scenarios``: names or group names (list or comma-separated). ``driver``: ``"model"``
     (the server behind ``client``, an SDK ``Client``), ``"expert"`` (no server; ``client`` may
     be None) or ``"expert-controller"`` (the expert's waypoints through LMDrive's controller,
-    checking the waypoint frame and the control mapping without a server). With
+    checking the waypoint frame and the control mapping without a server; the controller comes
+    from ``controller_factory()``, e.g. ``vldrive.control.Controller`` in the layer above). With
     ``report_dir`` a bird's-eye PNG per route and ``report.json`` are written there.
     ``max_steps`` ends a route after that many ticks (reason ``max_steps``); ``route_m`` cuts
     every route to its first metres (quick smoke runs).
     """
     if driver not in ("model", "expert", "expert-controller"):
         raise ValueError(f"driver: must be model, expert or expert-controller, got {driver!r}")
+    if driver == "expert-controller" and controller_factory is None:
+        raise ValueError("controller_factory: required for driver='expert-controller'")
     names = expand(scenarios)
     if driver == "model":
         if client is None:
@@ -544,7 +545,8 @@ def run_routes(client, scenarios, routes: int = 1, seed: int = 0, driver: str = 
             if driver == "model":
                 extra = _drive_model(client, sim, max_steps)
             else:
-                extra = _drive_expert(sim, max_steps, controller=(driver == "expert-controller"))
+                extra = _drive_expert(sim, max_steps, controller_factory()
+                                      if driver == "expert-controller" else None)
             res = sim.result()
             res.extra.update(extra)
             res.extra["driver"] = driver

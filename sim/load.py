@@ -46,7 +46,7 @@ new one joins (a new session, frame index from 0, in closed mode a new route).
 
 Transports: REST (`http://host:port`, protobuf bodies; a small keep-alive HTTP/1.1 client of
 its own per vehicle, or httpx) and gRPC (`host:port`, unary Step over grpc.aio with
-pre-serialised bytes). No torch, no server code: only the generated `vldrive.v1` messages.
+pre-serialised bytes). No torch, no server code: only the generated `wire.v1` messages.
 """
 from __future__ import annotations
 
@@ -65,7 +65,7 @@ from urllib.parse import urlsplit
 
 import numpy as np
 
-from vldrive.v1 import policy_pb2 as pb
+from wire.v1 import policy_pb2 as pb
 
 from .report import DEADLINE_MS, LoadReport, StepSamples, summarise
 

@@ -8,7 +8,7 @@ Every scenario is a highway-env environment configured for continuous control at
   for the highway) and lightly smoothed where highway-env's lanes do not join exactly;
 * a **navigator script**: the instructions a navigator would give along that route, as
   :class:`NavEvent` (route position → instruction kind, optionally with a "[x] meters"
-  distance to the manoeuvre), phrased with ``vldrive.instructions.render`` and a paraphrase
+  distance to the manoeuvre), phrased with ``wire.instructions.render`` and a paraphrase
   drawn from the route's seed;
 * optional **notices** (``notice_*`` ids) at route positions, and the **misleading windows**:
   route intervals where a given instruction is impossible (a lane change where there is no
@@ -61,7 +61,7 @@ import numpy as np
 os.environ.setdefault("SDL_VIDEODRIVER", "offscreen")
 os.environ.setdefault("PYGAME_HIDE_SUPPORT_PROMPT", "1")
 
-from vldrive import instructions as I  # noqa: E402  (torch-free)
+from wire import instructions as instruction_set  # noqa: E402  (torch-free)
 
 __all__ = [
     "SCENARIOS", "GROUPS", "expand", "Route", "NavEvent", "MisleadWindow", "Scenario",
@@ -244,14 +244,14 @@ class NavEvent:
     paraphrase: int = 0
 
     def instruction_id(self) -> int:
-        return I.id_for(self.kind, distance=self.distance)
+        return instruction_set.id_for(self.kind, distance=self.distance)
 
     def text(self, s_now: float) -> str:
         iid = self.instruction_id()
-        if I.get(iid).args:
+        if instruction_set.get(iid).args:
             x = max(1.0, (self.target_s if self.target_s is not None else s_now) - s_now)
-            return I.render(iid, self.paraphrase, x=x)
-        return I.render(iid, self.paraphrase)
+            return instruction_set.render(iid, self.paraphrase, x=x)
+        return instruction_set.render(iid, self.paraphrase)
 
 
 @dataclass
@@ -431,10 +431,10 @@ def _pick_kind(rng, *kinds: str) -> str:
 
 def _ev(rng, s: float, kind: str, target_s: float | None = None,
         p_distance: float = 0.5) -> NavEvent:
-    has_x = len(I.ids_for(kind)) > 1 and target_s is not None
+    has_x = len(instruction_set.ids_for(kind)) > 1 and target_s is not None
     dist = bool(has_x and rng.uniform() < p_distance)
     return NavEvent(s=s, kind=kind, distance=dist, target_s=target_s if dist else None,
-                    paraphrase=int(rng.integers(I.NUM_PARAPHRASES)))
+                    paraphrase=int(rng.integers(instruction_set.NUM_PARAPHRASES)))
 
 
 # --- builders --------------------------------------------------------------------------------

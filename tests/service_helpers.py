@@ -6,7 +6,7 @@ import base64
 import numpy as np
 import torch
 
-from service.codec import FrameInput, encode_png, lidar_bytes, raw_image
+from vldrive.sensors import FrameInput, encode_png, lidar_bytes, raw_image
 from service.engine import Engine, StepInput
 from service.metrics import Metrics
 from service.settings import ServerSettings
@@ -68,7 +68,7 @@ def json_step(t: int, speed: float = 3.0, png: bool = False, **extra) -> dict:
 
 
 def proto_step(t: int, session_id: str = "", speed: float = 3.0, **extra):
-    from vldrive.v1 import policy_pb2 as pb
+    from wire.v1 import policy_pb2 as pb
     cams, pts = arrays(t)
     msg = pb.StepRequest(session_id=session_id, frame_index=t, timestamp=t * 0.1, speed=speed,
                          lidar=lidar_bytes(pts))

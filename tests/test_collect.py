@@ -1,5 +1,5 @@
 """`vldrive collect` (vldrive/data/collect.py): the expert's routes in LMDrive's layout, read
-back by vldrive.data.lmdrive. Short routes (route_m 20–45 m) and vldrive-tiny's camera sizes
+back by apps.data.lmdrive. Short routes (route_m 20–45 m) and vldrive-tiny's camera sizes
 keep this file at a few seconds per collected route."""
 from __future__ import annotations
 
@@ -16,8 +16,8 @@ from PIL import Image
 
 from sim.drive import TickRecord, future_waypoints
 from vldrive.config import VLDriveConfig
-from vldrive.data import collect as C
-from vldrive.data.lmdrive import (LMDriveClipDataset, ego_targets, read_index, read_measurements,
+from apps.data import collect as collect_app
+from apps.data.lmdrive import (LMDriveClipDataset, ego_targets, read_index, read_measurements,
                                   read_navigation, read_notices)
 
 PRESET = "vldrive-tiny"
@@ -35,19 +35,19 @@ def cfg():
 
 @pytest.fixture(scope="module")
 def spec():
-    return C.resolve_sensor_spec(PRESET)
+    return collect_app.resolve_sensor_spec(PRESET)
 
 
 @pytest.fixture(scope="module")
 def dataset(tmp_path_factory, spec):
     root = tmp_path_factory.mktemp("collect")
-    sums = [C.collect(root, name, routes=1, seed=seed, sensor_spec=spec, noise=NOISE,
+    sums = [collect_app.collect(root, name, routes=1, seed=seed, sensor_spec=spec, noise=NOISE,
                       route_m=m, progress=False) for name, seed, m in (HIGHWAY, JUNCTION)]
     return root, sums
 
 
 def _route(name, seed):
-    return C.route_path(name, seed)
+    return collect_app.route_path(name, seed)
 
 
 def _meas(root, route):
@@ -196,11 +196,11 @@ def test_noise_perturbs_applied_control(dataset):
         pert = [i for i, d in enumerate(m) if d["perturbed"]]
         total += len(pert)
         assert r["perturbed_frames"] == len(pert)
-        assert all(i >= C.NOISE_WARMUP_TICKS for i in pert)
-        assert all(m[i]["s"] < r["length_m"] - C.NOISE_END_M for i in pert)
+        assert all(i >= collect_app.NOISE_WARMUP_TICKS for i in pert)
+        assert all(m[i]["s"] < r["length_m"] - collect_app.NOISE_END_M for i in pert)
         for i in pert:
             assert m[i]["steer"] != m[i]["expert_steer"]
-            assert abs(m[i]["steer"] - m[i]["expert_steer"]) <= C.NOISE_STEER[1] + 1e-6
+            assert abs(m[i]["steer"] - m[i]["expert_steer"]) <= collect_app.NOISE_STEER[1] + 1e-6
         for d in m:
             if not d["perturbed"]:
                 assert (d["steer"], d["throttle"]) == (d["expert_steer"], d["expert_throttle"])
@@ -215,7 +215,7 @@ def test_lane_pose_against_the_route(dataset, cfg):
     import math
 
     from sim.scenarios import make_scenario
-    from vldrive.data.frames import build_frame_store
+    from apps.data.frames import build_frame_store
     root, sums = dataset
     moved = 0.0
     for (name, seed, m), s in zip((HIGHWAY, JUNCTION), sums):
@@ -251,7 +251,7 @@ def test_lane_pose_against_the_route(dataset, cfg):
 def test_reproducible(dataset, spec, tmp_path):
     root, _ = dataset
     name, seed, m = HIGHWAY
-    C.collect(tmp_path, name, routes=1, seed=seed, sensor_spec=spec, noise=NOISE, route_m=m,
+    collect_app.collect(tmp_path, name, routes=1, seed=seed, sensor_spec=spec, noise=NOISE, route_m=m,
               progress=False)
     route = _route(name, seed)
     a, b = _tree(os.path.join(root, route)), _tree(os.path.join(tmp_path, route))
@@ -272,15 +272,15 @@ def test_accumulate_and_recollect(spec, tmp_path):
     (tmp_path / "navigation_instruction_list.txt").write_text(json.dumps(
         {"route_path": "town01/route_0", "start_frame": 0, "end_frame": 6,
          "instruction": "Turn left."}) + "\n")
-    s0 = C.collect(tmp_path, "highway-follow", seed=0, **kw)
-    s1 = C.collect(tmp_path, "highway-follow", seed=1, **kw)
+    s0 = collect_app.collect(tmp_path, "highway-follow", seed=0, **kw)
+    s1 = collect_app.collect(tmp_path, "highway-follow", seed=1, **kw)
     assert s0["perturbed_frames"] == s1["perturbed_frames"] == 0
     index = read_index(tmp_path / "dataset_index.txt")
     assert list(index) == ["town01/route_0", "highway-follow/seed00000",
                            "highway-follow/seed00001"]
     nav_before = (tmp_path / "navigation_instruction_list.txt").read_text()
     meas_before = (tmp_path / "highway-follow/seed00001/measurements_all.json").read_bytes()
-    C.collect(tmp_path, "highway-follow", seed=1, **kw)            # the same route again
+    collect_app.collect(tmp_path, "highway-follow", seed=1, **kw)            # the same route again
     assert (tmp_path / "dataset_index.txt").read_text().splitlines() == [
         "town01/route_0 7", "highway-follow/seed00000 " + str(index["highway-follow/seed00000"]),
         "highway-follow/seed00001 " + str(index["highway-follow/seed00001"])]
@@ -291,7 +291,7 @@ def test_accumulate_and_recollect(spec, tmp_path):
     # no temporary directories are left behind
     assert sorted(os.listdir(tmp_path / "highway-follow")) == ["seed00000", "seed00001"]
     # a re-collect with a shorter route rewrites that route (no stale frames)
-    C.collect(tmp_path, "highway-follow", seed=1, **{**kw, "route_m": None}, max_steps=5)
+    collect_app.collect(tmp_path, "highway-follow", seed=1, **{**kw, "route_m": None}, max_steps=5)
     assert read_index(tmp_path / "dataset_index.txt")["highway-follow/seed00001"] == 5
     assert len(os.listdir(tmp_path / "highway-follow/seed00001/rgb_full")) == 5
 
@@ -299,8 +299,8 @@ def test_accumulate_and_recollect(spec, tmp_path):
 def test_workers_match_single_process(spec, tmp_path):
     kw = dict(routes=2, seed=0, sensor_spec=spec, noise=NOISE, route_m=20.0, max_steps=12,
               progress=False)
-    C.collect(tmp_path / "one", "highway-follow", workers=1, **kw)
-    s = C.collect(tmp_path / "two", "highway-follow", workers=2, **kw)
+    collect_app.collect(tmp_path / "one", "highway-follow", workers=1, **kw)
+    s = collect_app.collect(tmp_path / "two", "highway-follow", workers=2, **kw)
     assert s["routes"] == 2 and s["workers"] == 2
     a, b = _tree(tmp_path / "one"), _tree(tmp_path / "two")
     assert sorted(a) == sorted(b)
@@ -309,7 +309,7 @@ def test_workers_match_single_process(spec, tmp_path):
 
 @pytest.fixture
 def cli_main():
-    from vldrive.cli import main
+    from apps.cli import main
     return main
 
 
@@ -343,11 +343,11 @@ def test_torch_free_with_checkpoint_config(tmp_path):
         {"format": "vldrive-checkpoint", "version": 1,
          "config": VLDriveConfig.from_name(PRESET).to_dict()}))
     code = (
-        "import sys; import vldrive.data.collect as C\n"
+        "import sys; import apps.data.collect as collect_app\n"
         "assert 'torch' not in sys.modules\n"
-        f"spec = C.resolve_sensor_spec(checkpoint={str(ck)!r})\n"
+        f"spec = collect_app.resolve_sensor_spec(checkpoint={str(ck)!r})\n"
         "assert spec['cameras']['front']['width'] == 200\n"
-        f"s = C.collect({str(tmp_path / 'ds')!r}, 'highway-follow', sensor_spec=spec, "
+        f"s = collect_app.collect({str(tmp_path / 'ds')!r}, 'highway-follow', sensor_spec=spec, "
         "max_steps=3, progress=False)\n"
         "assert s['frames'] == 3\n"
         "assert 'torch' not in sys.modules, 'torch imported'\n")

@@ -63,7 +63,7 @@ def test_unknown_fields_and_presets_rejected():
 
 
 def _info(preset):
-    out = subprocess.run([sys.executable, "-m", "vldrive.cli", "info", "--preset", preset, "--json"],
+    out = subprocess.run([sys.executable, "-m", "apps.cli", "info", "--preset", preset, "--json"],
                          capture_output=True, text=True, check=True)
     return json.loads(out.stdout)
 
@@ -89,6 +89,6 @@ def test_info_counts_match_allocated_model():
     assert rep["serving_total"] == sum(p.numel() for p in m.parameters())
     assert rep["components"]["lm_layers"] == sum(p.numel() for p in m.lm.layers.parameters()) + \
         m.lm.norm.weight.numel()
-    text = subprocess.run([sys.executable, "-m", "vldrive.cli", "info", "--preset", "vldrive-tiny"],
+    text = subprocess.run([sys.executable, "-m", "apps.cli", "info", "--preset", "vldrive-tiny"],
                           capture_output=True, text=True, check=True).stdout
     assert "serving total" in text and "encoder" in text

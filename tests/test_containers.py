@@ -370,7 +370,7 @@ def _local_argv(image_cmd: list[str], http_port: int, grpc_port: int,
 
     The `vldrive` console script beside this interpreter when the project is installed (as in
     the image), run outside the checkout so that only installed packages import; otherwise
-    `python -m vldrive.cli` from the repository root."""
+    `python -m apps.cli` from the repository root."""
     assert image_cmd[0] == "vldrive", image_cmd
     args = list(image_cmd[1:])
     args[args.index("--http-port") + 1] = str(http_port)
@@ -378,7 +378,7 @@ def _local_argv(image_cmd: list[str], http_port: int, grpc_port: int,
     script = Path(sys.executable).parent / "vldrive"
     if script.is_file():
         return [str(script), *args], workdir
-    return [sys.executable, "-m", "vldrive.cli", *args], REPO
+    return [sys.executable, "-m", "apps.cli", *args], REPO
 
 
 def test_image_entry_command_serves_and_drains_on_sigterm(final_stage, tmp_path):

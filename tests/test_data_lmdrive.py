@@ -9,8 +9,8 @@ import pytest
 import torch
 from PIL import Image
 
-from vldrive import instructions
-from vldrive.data.lmdrive import (LMDriveClipDataset, ego_targets, read_measurements,
+from wire import instructions
+from apps.data.lmdrive import (LMDriveClipDataset, ego_targets, read_measurements,
                                   split_rgb_full)
 from vldrive.encoder import LMDriveEncoder
 

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 
-from service.errors import ServiceError
+from wire.errors import ServiceError
 from service_helpers import make_engine, step_input
 
 POISON_SPEED = 7.25          # the frame whose encoder features are made NaN

@@ -14,7 +14,7 @@ import pytest
 
 from sim.drive import VehicleSim, _drive_expert
 from sim.scenarios import DEFAULT_ROUTE_M, EXTENDABLE, make_scenario
-from vldrive import evaluate as E
+from apps import evaluate
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -35,9 +35,9 @@ def tiny_checkpoint(tmp_path_factory):
 
 
 def _cli_main():
-    """vldrive.cli.main, with stand-ins for sibling subcommand modules that do not import
+    """apps.cli.main, with stand-ins for sibling subcommand modules that do not import
     (they are written concurrently; eval does not need them)."""
-    for name in ("vldrive.data.collect", "vldrive.train"):
+    for name in ("apps.data.collect", "apps.train"):
         try:
             importlib.import_module(name)
         except Exception:
@@ -45,38 +45,38 @@ def _cli_main():
             stub.add_arguments = lambda p: None
             stub.run = lambda args: 0
             sys.modules[name] = stub
-    from vldrive.cli import main
+    from apps.cli import main
     return main
 
 
 # --- seeds and splits ------------------------------------------------------------------------
 
 def test_route_seeds_are_held_out():
-    s0 = E.route_seeds(0, 4)
+    s0 = evaluate.route_seeds(0, 4)
     assert s0 == [100000, 100001, 100002, 100003] and min(s0) > 9999   # training: 0 … 9999
-    assert E.route_seeds(2, 3) == [102000, 102001, 102002]
-    assert not set(E.route_seeds(1, 1000)) & set(E.route_seeds(0, 1000))
+    assert evaluate.route_seeds(2, 3) == [102000, 102001, 102002]
+    assert not set(evaluate.route_seeds(1, 1000)) & set(evaluate.route_seeds(0, 1000))
     with pytest.raises(ValueError, match="routes"):
-        E.route_seeds(0, 1001)
-    pairs = E.split_routes(E.SPLITS["tiny"])
-    assert len(pairs) == 16 and len(E.split_routes(E.SPLITS["short"])) == 18
-    assert len(E.split_routes(E.SPLITS["long"])) == 8
-    assert E.split_routes(E.SPLITS["long"], routes=1, scenarios="racetrack") == [
+        evaluate.route_seeds(0, 1001)
+    pairs = evaluate.split_routes(evaluate.SPLITS["tiny"])
+    assert len(pairs) == 16 and len(evaluate.split_routes(evaluate.SPLITS["short"])) == 18
+    assert len(evaluate.split_routes(evaluate.SPLITS["long"])) == 8
+    assert evaluate.split_routes(evaluate.SPLITS["long"], routes=1, scenarios="racetrack") == [
         ("racetrack-follow", 100000)]
 
 
 def test_long_split_routes_are_long_and_the_expert_completes_one():
-    sp = E.SPLITS["long"]
-    lengths = E.verify_split_lengths(sp, E.split_routes(sp, routes=1))
+    sp = evaluate.SPLITS["long"]
+    lengths = evaluate.verify_split_lengths(sp, evaluate.split_routes(sp, routes=1))
     assert set(lengths) == set(EXTENDABLE)
     assert all(500.0 < L <= 600.0 for v in lengths.values() for L in v), lengths
     # a scenario that cannot be extended is named
     with pytest.raises(ValueError, match="intersection-left seed 100000.*cannot be extended"):
-        E.verify_split_lengths(sp, [("intersection-left", 100000)])
+        evaluate.verify_split_lengths(sp, [("intersection-left", 100000)])
     # the expert drives a whole long highway route (≈ 500 ticks at 12 m/s)
     sim = VehicleSim("highway-follow", 100000, None, route_m=sp.route_m)
     assert sim.route.length > 500.0
-    _drive_expert(sim, None, controller=False)
+    _drive_expert(sim, None, controller=None)
     r = sim.result()
     assert r.reason == "completed" and r.rc == 100.0 and r.collisions == 0, r.to_dict()
 
@@ -107,7 +107,7 @@ def test_extended_scenarios_keep_the_default_and_loop_the_racetrack():
 
 def _expert_drive(name, seed=100000):
     sim = VehicleSim(name, seed, None)
-    _drive_expert(sim, None, controller=False)
+    _drive_expert(sim, None, controller=None)
     assert sim.result().reason == "completed"
     return sim
 
@@ -116,44 +116,44 @@ def test_turn_classifier_on_the_experts_drives():
     positions = {}
     for direction in ("left", "straight", "right"):
         sim = _expert_drive(f"intersection-{direction}")
-        j = E.junction_outcome(sim)
+        j = evaluate.junction_outcome(sim)
         assert j == {"kind": "turn", "instructed": direction, "taken": direction, "match": True}
         positions[direction] = [(h.x, h.y) for h in sim.history]
         # stopped before the junction: it never cleared it
         s_j = sim.sc.info["s_junction"]
         before = [(h.x, h.y) for h in sim.history if h.s < s_j - 5.0]
-        assert len(before) > 10 and E.classify_turn(sim.sc, before) == "none"
-        assert E.junction_outcome(sim, before)["match"] is False
+        assert len(before) > 10 and evaluate.classify_turn(sim.sc, before) == "none"
+        assert evaluate.junction_outcome(sim, before)["match"] is False
         # still inside the junction at the end
         inside = [(h.x, h.y) for h in sim.history if h.s < s_j + 6.0]
-        assert E.classify_turn(sim.sc, inside) == "none"
+        assert evaluate.classify_turn(sim.sc, inside) == "none"
     # the same junction geometry: a left drive on the right-turn route is a mismatch
     sc = make_scenario("intersection-right", 100000)
-    assert E.classify_turn(sc, positions["left"]) == "left"
-    assert E.classify_turn(sc, positions["straight"]) == "straight"
+    assert evaluate.classify_turn(sc, positions["left"]) == "left"
+    assert evaluate.classify_turn(sc, positions["straight"]) == "straight"
     # a trajectory that stops short (the model standing still) never clears it either
-    assert E.classify_turn(sc, [tuple(sc.route.points[0])] * 50) == "none"
+    assert evaluate.classify_turn(sc, [tuple(sc.route.points[0])] * 50) == "none"
 
 
 def test_exit_classifier_on_the_experts_drives():
     sim = _expert_drive("roundabout-exit-1")
-    assert E.junction_outcome(sim) == {"kind": "exit", "instructed": 1, "taken": 1,
+    assert evaluate.junction_outcome(sim) == {"kind": "exit", "instructed": 1, "taken": 1,
                                        "match": True}
     sc3 = make_scenario("roundabout-exit-3", 100000)
     sc2 = make_scenario("roundabout-exit-2", 100000)
     # the exit-3 route's own polyline leaves by exit 3, exit-2's by exit 2
-    assert E.classify_exit(sc3, sc3.route.points) == 3
-    assert E.classify_exit(sc2, sc2.route.points) == 2
-    assert E.classify_exit(sc3, sim.sc.route.points) == 1
+    assert evaluate.classify_exit(sc3, sc3.route.points) == 3
+    assert evaluate.classify_exit(sc2, sc2.route.points) == 2
+    assert evaluate.classify_exit(sc3, sim.sc.route.points) == 1
     ring = int(np.argmax(np.linalg.norm(sc3.route.points, axis=1) < 26.0))
-    assert E.classify_exit(sc3, sc3.route.points[:ring + 20]) is None     # still on the ring
-    assert E.classify_exit(sc3, sc3.route.points[:10]) is None            # never entered
+    assert evaluate.classify_exit(sc3, sc3.route.points[:ring + 20]) is None     # still on the ring
+    assert evaluate.classify_exit(sc3, sc3.route.points[:10]) is None            # never entered
 
 
 # --- the suite against the in-process server -------------------------------------------------
 
 def test_evaluate_one_route_in_process(tiny_checkpoint, tmp_path):
-    r = E.evaluate(checkpoint=tiny_checkpoint, split="tiny", routes=1, max_steps=15,
+    r = evaluate.evaluate(checkpoint=tiny_checkpoint, split="tiny", routes=1, max_steps=15,
                    scenarios=["intersection-left"], report_dir=tmp_path, progress=False)
     assert set(r) == {"tiny", "meta"}
     t = r["tiny"]
@@ -174,7 +174,7 @@ def test_evaluate_one_route_in_process(tiny_checkpoint, tmp_path):
     meta = r["meta"]
     assert meta["checkpoint"] == tiny_checkpoint and meta["seed"] == 0
     assert meta["model"]["preset"] == "vldrive-tiny" and meta["wall_s"] > 0
-    assert meta["threads"] == E.DEFAULT_THREADS
+    assert meta["threads"] == evaluate.DEFAULT_THREADS
     json.dumps(r)
     # report dir: one subdir per split/driver with the route's PNG and report.json
     for d in ("expert", "model", "floor"):
@@ -183,7 +183,7 @@ def test_evaluate_one_route_in_process(tiny_checkpoint, tmp_path):
         assert rep["routes"][0]["instructions_mode"] == ("empty" if d == "floor" else "normal")
         assert (tmp_path / "tiny" / d / "intersection-left_seed100000.png").stat().st_size > 0
     assert json.loads((tmp_path / "eval.json").read_text())["tiny"]["model"]["routes"] == 1
-    table = E.format_table(r)
+    table = evaluate.format_table(r)
     for row in ("expert (ceiling)", "model", "floor (no instruction)", "model DS / expert DS",
                 "turn"):
         assert row in table
@@ -215,11 +215,11 @@ def test_cli_missing_checkpoint_exits_2(tmp_path, monkeypatch, capsys):
     assert "make model" in capsys.readouterr().err
     # the expert alone needs no checkpoint
     with pytest.raises(ValueError, match="nothing to drive"):
-        E.evaluate(model=False, expert=False)
+        evaluate.evaluate(model=False, expert=False)
 
 
 def test_evaluate_imports_without_torch():
-    code = ("import sys, vldrive.evaluate, vldrive.cli\n"
+    code = ("import sys, apps.evaluate, apps.cli\n"
             "assert 'torch' not in sys.modules, 'torch imported'\n"
             "assert 'sim.drive' not in sys.modules\n")
     out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True,

@@ -10,8 +10,8 @@ from grpc_reflection.v1alpha import reflection_pb2, reflection_pb2_grpc
 
 from service.grpc_server import build_server, set_serving
 from service.rest import create_app
-from vldrive.v1 import policy_pb2 as pb
-from vldrive.v1 import policy_pb2_grpc as pb_grpc
+from wire.v1 import policy_pb2 as pb
+from wire.v1 import policy_pb2_grpc as pb_grpc
 
 from service_helpers import json_step, make_engine, outcome_key, proto_step
 from test_service_rest import INSTR, INSTR2, NOTICE, drive_json, f32, proto_to_dict

@@ -10,7 +10,7 @@ import pytest
 from fastapi.testclient import TestClient
 
 from service.rest import PROTO, create_app
-from vldrive.v1 import policy_pb2 as pb
+from wire.v1 import policy_pb2 as pb
 
 from service_helpers import json_step, make_engine, outcome_key, proto_step
 

@@ -23,7 +23,7 @@ from sim.client import (JSON, PROTO, AsyncClient, Client, DeadlineExceeded, Fail
                         Frame, InvalidArgument, ModelInfo, NotFound, ResourceExhausted,
                         StepResult, TransportError, Unauthenticated, Unavailable, VLDriveError,
                         encode_step_json, encode_step_proto, patch_step_json, patch_step_proto)
-from vldrive.v1 import policy_pb2 as pb
+from wire.v1 import policy_pb2 as pb
 
 from service_helpers import arrays, make_engine
 
@@ -432,10 +432,10 @@ def test_client_side_timeout_is_deadline_exceeded():
 
 def test_sim_client_imports_without_torch():
     code = ("import sys; sys.modules['torch'] = None\n"
-            "import sim.client as c\n"
+            "import sim.client as sdk\n"
             "assert 'torch' not in {m.split('.')[0] for m, v in sys.modules.items() if v}\n"
-            "c.Client('http://127.0.0.1:9', timeout=1).close()\n"
-            "c.Client('127.0.0.1:9', 'grpc', timeout=1).close()\n"
+            "sdk.Client('http://127.0.0.1:9', timeout=1).close()\n"
+            "sdk.Client('127.0.0.1:9', 'grpc', timeout=1).close()\n"
             "print('ok')")
     env = dict(os.environ, PYTHONPATH=str(ROOT))
     r = subprocess.run([sys.executable, "-c", code], cwd=ROOT, env=env, capture_output=True,

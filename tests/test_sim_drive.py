@@ -179,7 +179,7 @@ def test_navigator_misleading_empty_notices_and_labels():
     k = kinds.index("misleading")
     mis, res = sim.spoken[k], sim.spoken[kinds.index("restore")]
     assert res["step"] - mis["step"] == 20 and sim.spoken[k]["id"] is not None
-    from vldrive.instructions import is_misleading_candidate
+    from wire.instructions import is_misleading_candidate
     assert is_misleading_candidate(mis["id"])
     assert said.get("notice")
     # driven-future labels: 5 points, 0.5 s apart, forward = −y

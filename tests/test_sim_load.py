@@ -18,8 +18,8 @@ import pytest
 
 from sim.load import LoadConfig, LoadStep, parse_ramp, parse_url, run_load
 from sim.report import LoadReport, StepSamples, find_knee, is_saturated, summarise
-from vldrive.v1 import policy_pb2 as pb
-from vldrive.v1 import policy_pb2_grpc as pb_grpc
+from wire.v1 import policy_pb2 as pb
+from wire.v1 import policy_pb2_grpc as pb_grpc
 
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -1,4 +1,4 @@
-"""The instruction set (vldrive.instructions) and the instruction tokenizer (vldrive.tokenizer)."""
+"""The instruction set (wire.instructions) and the instruction tokenizer (vldrive.tokenizer)."""
 import json
 import random
 import subprocess
@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from tokenizers import Tokenizer, decoders, models, normalizers, processors
 
-from vldrive import instructions as I
+from wire import instructions as instruction_set
 from vldrive.tokenizer import (BOS_ID, EOS_ID, PAD_ID, UNK_ID, InstructionTokenizer,
                                default_tokenizer, train_default_tokenizer, validate_text)
 
@@ -23,12 +23,12 @@ def tok():
 
 # ----------------------------------------------------------------------------- instructions --
 def test_instruction_table_shape():
-    assert len(I.INSTRUCTIONS) == 65
-    assert [ins.id for ins in I.INSTRUCTIONS] == list(range(65))
-    assert all(len(ins.paraphrases) == 8 for ins in I.INSTRUCTIONS)
-    every = [p for ins in I.INSTRUCTIONS for p in ins.paraphrases]
+    assert len(instruction_set.INSTRUCTIONS) == 65
+    assert [ins.id for ins in instruction_set.INSTRUCTIONS] == list(range(65))
+    assert all(len(ins.paraphrases) == 8 for ins in instruction_set.INSTRUCTIONS)
+    every = [p for ins in instruction_set.INSTRUCTIONS for p in ins.paraphrases]
     assert len(set(every)) == 65 * 8                      # distinct, also across ids
-    assert len({ins.name for ins in I.INSTRUCTIONS}) == 65
+    assert len({ins.name for ins in instruction_set.INSTRUCTIONS}) == 65
 
 
 def test_instruction_groups_follow_lmdrive_ranges():
@@ -38,28 +38,28 @@ def test_instruction_groups_follow_lmdrive_ranges():
               "keep_straight": range(42, 46), "highway": range(46, 50),
               "notice": range(50, 60), "command": range(60, 65)}
     for group, ids in groups.items():
-        assert [ins.id for ins in I.INSTRUCTIONS if ins.group == group] == list(ids), group
-    assert I.notice_ids() == tuple(range(50, 60))
-    assert all(I.is_notice(i) == (50 <= i < 60) for i in range(65))
+        assert [ins.id for ins in instruction_set.INSTRUCTIONS if ins.group == group] == list(ids), group
+    assert instruction_set.notice_ids() == tuple(range(50, 60))
+    assert all(instruction_set.is_notice(i) == (50 <= i < 60) for i in range(65))
 
 
 def test_lookup_by_kind():
-    assert I.ids_for("turn_left") == (0, 2)
-    assert I.ids_for("intersection_left") == (4, 7)
-    assert I.id_for("intersection_straight", distance=True) == 9
-    assert I.ids_for("roundabout_exit_2") == (23,)
-    assert I.ids_for("left_then_right") == (26,)
-    assert I.ids_for("lane_change_right") == (35, 37)
-    assert I.ids_for("follow_highway") == (39, 41)
-    assert I.ids_for("notice_bicycle") == (51,)
-    assert I.ids_for("stop") == (62,)
-    assert I.get(41).args == ("x",) and I.get(39).args == ()
+    assert instruction_set.ids_for("turn_left") == (0, 2)
+    assert instruction_set.ids_for("intersection_left") == (4, 7)
+    assert instruction_set.id_for("intersection_straight", distance=True) == 9
+    assert instruction_set.ids_for("roundabout_exit_2") == (23,)
+    assert instruction_set.ids_for("left_then_right") == (26,)
+    assert instruction_set.ids_for("lane_change_right") == (35, 37)
+    assert instruction_set.ids_for("follow_highway") == (39, 41)
+    assert instruction_set.ids_for("notice_bicycle") == (51,)
+    assert instruction_set.ids_for("stop") == (62,)
+    assert instruction_set.get(41).args == ("x",) and instruction_set.get(39).args == ()
     with pytest.raises(ValueError, match=r"^kind: "):
-        I.ids_for("fly_away")
+        instruction_set.ids_for("fly_away")
     with pytest.raises(ValueError, match=r"^distance: "):
-        I.id_for("roundabout_exit_1", distance=True)
-    assert I.is_misleading_candidate(0) and I.is_misleading_candidate(34)
-    assert not I.is_misleading_candidate(6) and not I.is_misleading_candidate(50)
+        instruction_set.id_for("roundabout_exit_1", distance=True)
+    assert instruction_set.is_misleading_candidate(0) and instruction_set.is_misleading_candidate(34)
+    assert not instruction_set.is_misleading_candidate(6) and not instruction_set.is_misleading_candidate(50)
 
 
 def test_lmdrive_examples_present():
@@ -72,41 +72,41 @@ def test_lmdrive_examples_present():
                 51: "Please watch out for the bicycle up ahead.",
                 62: "Please halt your vehicle immediately."}
     for i, text in examples.items():
-        assert text in I.get(i).paraphrases, i
+        assert text in instruction_set.get(i).paraphrases, i
 
 
 def test_render_fills_distance_and_picks_paraphrase():
-    assert I.render(7, x=35) == "At the intersection in 35 meters, turn left."
-    assert I.render(41, paraphrase=3, x=120.4) == "Proceed along the highway for 120 meters."
-    assert I.render(41, paraphrase=3, x=np.float32(80.0)) == \
+    assert instruction_set.render(7, x=35) == "At the intersection in 35 meters, turn left."
+    assert instruction_set.render(41, paraphrase=3, x=120.4) == "Proceed along the highway for 120 meters."
+    assert instruction_set.render(41, paraphrase=3, x=np.float32(80.0)) == \
         "Proceed along the highway for 80 meters."
-    assert I.render(26) == "Left, then right."                  # default: paraphrase 0
-    a = I.render(5, rng=random.Random(7))
-    assert a == I.render(5, rng=random.Random(7)) and a in I.get(5).paraphrases
-    assert I.render(5, rng=np.random.default_rng(0)) in I.get(5).paraphrases
-    assert all("[" not in t and "{" not in t for t in I.all_texts())
+    assert instruction_set.render(26) == "Left, then right."                  # default: paraphrase 0
+    a = instruction_set.render(5, rng=random.Random(7))
+    assert a == instruction_set.render(5, rng=random.Random(7)) and a in instruction_set.get(5).paraphrases
+    assert instruction_set.render(5, rng=np.random.default_rng(0)) in instruction_set.get(5).paraphrases
+    assert all("[" not in t and "{" not in t for t in instruction_set.all_texts())
 
 
 def test_render_errors_name_the_argument():
     with pytest.raises(ValueError, match=r"^x: missing argument for instruction 7"):
-        I.render(7)
+        instruction_set.render(7)
     with pytest.raises(ValueError, match=r"^x: unexpected argument"):
-        I.render(4, x=10)
+        instruction_set.render(4, x=10)
     with pytest.raises(ValueError, match=r"^x: must be finite"):
-        I.render(7, x=-3)
+        instruction_set.render(7, x=-3)
     with pytest.raises(ValueError, match=r"^x: must be a number"):
-        I.render(7, x="ten")
+        instruction_set.render(7, x="ten")
     with pytest.raises(ValueError, match=r"^instruction_id: "):
-        I.render(65)
+        instruction_set.render(65)
     with pytest.raises(ValueError, match=r"^paraphrase: "):
-        I.render(0, paraphrase=8)
+        instruction_set.render(0, paraphrase=8)
 
 
 def test_all_texts_is_deterministic_and_complete():
-    texts = I.all_texts()
-    n_args = sum(1 for ins in I.INSTRUCTIONS if ins.args)
-    assert len(texts) == (65 - n_args) * 8 + n_args * 8 * len(I.REPRESENTATIVE_DISTANCES)
-    assert texts == I.all_texts()
+    texts = instruction_set.all_texts()
+    n_args = sum(1 for ins in instruction_set.INSTRUCTIONS if ins.args)
+    assert len(texts) == (65 - n_args) * 8 + n_args * 8 * len(instruction_set.REPRESENTATIVE_DISTANCES)
+    assert texts == instruction_set.all_texts()
 
 
 # -------------------------------------------------------------------------------- tokenizer --
@@ -134,7 +134,7 @@ def test_training_is_deterministic(tok):
 
 
 def test_round_trip_every_rendered_instruction(tok):
-    texts = I.all_texts()
+    texts = instruction_set.all_texts()
     for text, ids in zip(texts, tok.encode_batch(texts)):
         assert tok.unk_id not in ids
         assert tok.decode(ids) == text
@@ -167,7 +167,7 @@ def test_save_load_identical_ids(tok, tmp_path):
                    InstructionTokenizer.load(path),
                    InstructionTokenizer.from_str(tok.to_str())):
         assert (loaded.pad_id, loaded.bos_id, loaded.eos_id) == (PAD_ID, BOS_ID, EOS_ID)
-        for text in I.all_texts()[::7]:
+        for text in instruction_set.all_texts()[::7]:
             assert loaded.encode(text) == tok.encode(text)
         assert loaded.encode("a </s>") == tok.encode("a </s>")
     file_path = tok.save(tmp_path / "other" / "tok.json")

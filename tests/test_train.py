@@ -10,10 +10,10 @@ import torch
 
 from dataset_helpers import cfg, root  # noqa: F401  (shared fixtures)
 from vldrive.checkpoint import load_checkpoint
-from vldrive.data.features import build_feature_cache
-from vldrive.data.frames import build_frame_store, to_encoder_inputs
-from vldrive.data.lmdrive import LMDriveClipDataset
-from vldrive.train import TRAIN_PRESETS, TrainConfig, train
+from apps.data.features import build_feature_cache
+from apps.data.frames import build_frame_store, to_encoder_inputs
+from apps.data.lmdrive import LMDriveClipDataset
+from apps.train import TRAIN_PRESETS, TrainConfig, train
 
 
 def _tc(root, out, recipe, **kw):
@@ -27,7 +27,7 @@ def test_frame_store_equals_the_reader(root, cfg):
     item = ds[0]                                   # route a, frames 0…29
     ra = store.route_no["routes/a"]
     frames = item["frame_ids"].tolist()
-    from service.codec import SensorCodec
+    from vldrive.sensors import SensorCodec
     x = to_encoder_inputs(store.batch([(ra, f) for f in frames]), SensorCodec(cfg).lut)
     for k in ("rgb_front", "rgb_left", "rgb_right", "rgb_rear", "rgb_center", "velocity"):
         assert torch.equal(x[k], item["inputs"][k]), k
@@ -48,7 +48,7 @@ def test_frame_store_equals_the_reader(root, cfg):
 
 
 def test_feature_cache_equals_the_encoder(root, cfg):
-    from service.codec import SensorCodec
+    from vldrive.sensors import SensorCodec
     from vldrive.encoder import LMDriveEncoder
     torch.manual_seed(0)
     enc = LMDriveEncoder(cfg.encoder).eval()
@@ -89,7 +89,7 @@ def test_encoder_stage_lane_loss_only_where_recorded(root, tmp_path):
     """LMDrive's own layout records no lane pose: the auxiliary term is skipped (the loss is the
     waypoint L1 alone); a route collected by `vldrive collect` records it and the loss is
     waypoint L1 + lane_weight · (lateral L1 + heading_scale · heading L1)."""
-    from vldrive.data import collect as C
+    from apps.data import collect as collect_app
     train(_tc(root, tmp_path / "no-lane", "tiny-encoder", steps=3, val_every=3),
           progress=False)
     rec = json.loads((tmp_path / "no-lane" / "history.json").read_text())["train"]
@@ -97,8 +97,8 @@ def test_encoder_stage_lane_loss_only_where_recorded(root, tmp_path):
         assert r["lane_lateral_l1"] == 0.0 and r["lane_heading_l1"] == 0.0
         assert r["loss"] == pytest.approx(r["waypoint_l1"], rel=1e-6)
     data = tmp_path / "collected"
-    C.collect(data, "intersection-right", routes=1, seed=2,
-              sensor_spec=C.resolve_sensor_spec("vldrive-tiny"), noise=2.0, route_m=30.0,
+    collect_app.collect(data, "intersection-right", routes=1, seed=2,
+              sensor_spec=collect_app.resolve_sensor_spec("vldrive-tiny"), noise=2.0, route_m=30.0,
               progress=False)
     train(_tc(data, tmp_path / "lane", "tiny-encoder", steps=3, val_every=3, val_fraction=0.0,
               lane_weight=0.5, heading_scale=4.0), progress=False)

@@ -3,7 +3,7 @@
 Two sources of tokenizers, one wrapper (:class:`InstructionTokenizer`):
 
 * :func:`train_default_tokenizer` trains a small **byte-level BPE** on
-  :func:`vldrive.instructions.all_texts` for the from-scratch presets (vocab 512). Byte-level
+  :func:`wire.instructions.all_texts` for the from-scratch presets (vocab 512). Byte-level
   means every string encodes (no ``<unk>`` ever) and decode(encode(t)) == t exactly. Digits are
   split one per token (``"35"`` → ``"3"``, ``"5"``), so any distance tokenizes the same way.
   No normaliser: case and punctuation are kept. Training is deterministic (the ``tokenizers``
@@ -215,7 +215,7 @@ class InstructionTokenizer:
 
 
 def _corpus() -> list[str]:
-    from vldrive.instructions import all_texts
+    from wire.instructions import all_texts
     return all_texts() + list(_EXTRA_TEXTS)
 
 

@@ -8,11 +8,11 @@ Layout under ``root``:
   route_frames, bad_case; each line is one clip;
 * ``notice_instruction_list.json`` (optional) — ``{route_path: [{frame_id, instruction_id,
   instruction_args[, instruction]}, ...]}``; the text is ``instruction`` when present, else
-  ``vldrive.instructions.render(instruction_id, paraphrase=0, ...)``;
+  ``wire.instructions.render(instruction_id, paraphrase=0, ...)``;
 * per route: ``rgb_full/%04d.jpg`` (front, left, right, rear stacked vertically, each view at
   the FRONT's native size ``sensors.front_width × front_height``, so the image is
   ``front_width × 4·front_height``; the side views are resized (PIL bilinear) to their native
-  ``side_width × side_height`` when split, then handed to ``service.codec.SensorCodec``),
+  ``side_width × side_height`` when split, then handed to ``vldrive.sensors.SensorCodec``),
   ``lidar/%04d.npy`` (N×4 float32 in the model's LiDAR frame), ``measurements_all.json``.
 
 ``measurements_all.json`` is a JSON list with one dict per frame (index = frame id) holding at
@@ -57,8 +57,8 @@ import torch
 from PIL import Image
 from torch.utils.data import Dataset
 
-from service.codec import FrameInput, SensorCodec, raw_image
-from vldrive import instructions
+from vldrive.sensors import FrameInput, SensorCodec, raw_image
+from wire import instructions
 from vldrive.config import VLDriveConfig
 
 __all__ = ["LMDriveClipDataset", "read_index", "read_navigation", "read_notices",

@@ -14,8 +14,8 @@ def param_report(preset: str) -> dict:
     """Per-component parameter counts, computed on the meta device (nothing allocated)."""
     import torch
 
-    from .config import VLDriveConfig
-    from .model import VLDrive
+    from vldrive.config import VLDriveConfig
+    from vldrive.model import VLDrive
 
     cfg = VLDriveConfig.from_name(preset)
     with torch.device("meta"):
@@ -73,12 +73,12 @@ def cmd_info(args) -> int:
 def cmd_smoke(args) -> int:
     import torch
 
-    from .checkpoint import load_checkpoint, parse_dtype
-    from .config import VLDriveConfig
-    from .control import Controller
-    from .model import VLDrive
-    from .synthetic import synthetic_sensors
-    from .tokenizer import default_tokenizer
+    from vldrive.checkpoint import load_checkpoint, parse_dtype
+    from vldrive.config import VLDriveConfig
+    from vldrive.control import Controller
+    from vldrive.model import VLDrive
+    from vldrive.synthetic import synthetic_sensors
+    from vldrive.tokenizer import default_tokenizer
 
     torch.set_num_threads(args.threads)
     if args.checkpoint:
@@ -144,10 +144,10 @@ def main(argv: list[str] | None = None) -> int:
     # collect / train / eval live in their own modules: each has add_arguments(p) and run(args)
     commands = {"info": cmd_info, "smoke": cmd_smoke, "serve": cmd_serve}
     for name, module, help_ in (
-            ("collect", "vldrive.data.collect",
+            ("collect", "apps.data.collect",
              "the simulator's expert drives the scenarios; writes an LMDrive-layout dataset"),
-            ("train", "vldrive.train", "train VLDrive (joint loss) on LMDrive-layout data"),
-            ("eval", "vldrive.evaluate",
+            ("train", "apps.train", "train VLDrive (joint loss) on LMDrive-layout data"),
+            ("eval", "apps.evaluate",
              "closed-loop DS / RC / IS per route-length split vs the expert and a floor")):
         import importlib
         mod = importlib.import_module(module)

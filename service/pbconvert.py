@@ -1,11 +1,11 @@
-"""Protobuf ↔ engine conversions, shared by the gRPC servicer and REST's x-protobuf bodies."""
+"""Protobuf messages ↔ the engine's inputs and outcomes, shared by the gRPC servicer and REST's x-protobuf bodies."""
 from __future__ import annotations
 
 import json
 
-from vldrive.v1 import policy_pb2 as pb
+from wire.v1 import policy_pb2 as pb
 
-from .codec import FrameInput, ImageInput
+from vldrive.sensors import FrameInput, ImageInput
 from .engine import StepInput, StepOutcome
 
 

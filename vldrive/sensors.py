@@ -17,7 +17,7 @@ Pre-processing follows LMDrive's agent (`vldrive.config.SensorConfig`):
   ``ego_box``) removed; above ``encoder.max_points`` a permutation drawn from
   ``numpy.random.default_rng(seed)`` picks the points kept (LMDrive shuffles, then truncates).
 
-Every rejection is `service.errors.invalid(field, message)`. All checks that need no pixel
+Every rejection is a `vldrive.errors.FieldError(field, message)` (a ValueError). All checks that need no pixel
 decoding (view names, speed, LiDAR, image headers: format, size, channels) run before any
 image is decoded, so a bad or oversized payload costs no decode time. Encoded images are
 opened with the JPEG / PNG readers only (other formats are never tried) and their size is
@@ -55,7 +55,7 @@ import numpy as np
 import torch
 from PIL import Image, JpegImagePlugin, PngImagePlugin
 
-from service.errors import invalid
+from .errors import FieldError as invalid
 from vldrive.config import CAMERA_VIEWS, VLDriveConfig
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)

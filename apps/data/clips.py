@@ -17,7 +17,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from . import lmdrive as L
+from . import lmdrive
 from .frames import FrameStore
 
 __all__ = ["ClipSpec", "ClipSampler", "load_entries"]
@@ -34,10 +34,10 @@ class ClipSpec:
 
 def load_entries(root: str, store: FrameStore, skip_bad_cases: bool = True) -> list[dict]:
     out = []
-    for e in L.read_navigation(os.path.join(root, "navigation_instruction_list.txt")):
+    for e in lmdrive.read_navigation(os.path.join(root, "navigation_instruction_list.txt")):
         if skip_bad_cases and bool(e.get("bad_case", False)):
             continue
-        route = L._norm(e["route_path"])
+        route = lmdrive._norm(e["route_path"])
         if route not in store.route_no:
             raise ValueError(f"navigation entry {e['_line']}: route {route!r} is not in the store")
         e = dict(e, route_no=store.route_no[route])
@@ -62,7 +62,7 @@ class ClipSampler:
     def clip(self, entry: dict, last: int, end_label: bool) -> ClipSpec:
         first = max(int(entry["start_frame"]), last - self.max_frames + 1)
         frames = np.arange(first, last + 1)
-        route = L._norm(entry["route_path"])
+        route = lmdrive._norm(entry["route_path"])
         notices = [(int(np.searchsorted(frames, fid)), text)
                    for fid, text in self.notices.get(route, []) if first <= fid <= last]
         return ClipSpec(entry["route_no"], frames, str(entry["instruction"]), notices, end_label)

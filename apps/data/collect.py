@@ -1,5 +1,5 @@
 """`vldrive collect`: the simulator's expert drives the scenarios and writes a dataset in
-LMDrive's layout — exactly what ``vldrive.data.lmdrive`` reads, so one reader serves real LMDrive
+LMDrive's layout — exactly what ``apps.data.lmdrive`` reads, so one reader serves real LMDrive
 data and ours.
 
     vldrive collect --out DIR [--scenarios all] [--routes N] [--seed S]
@@ -138,8 +138,8 @@ def resolve_sensor_spec(preset: str | None = None, checkpoint: str | None = None
 def _match_args(instruction_id: int, text: str) -> list | None:
     """The arguments with which ``text`` renders instruction ``instruction_id`` ([x] or []),
     None if no paraphrase of it matches."""
-    from vldrive import instructions as I
-    ins = I.get(instruction_id)
+    from wire import instructions
+    ins = instructions.get(instruction_id)
     for tpl in ins.paraphrases:
         parts = _PLACEHOLDER.split(tpl)       # literal, name, literal, name, …
         rx = "".join(re.escape(p) if i % 2 == 0 else r"(\d+)" for i, p in enumerate(parts))
@@ -150,8 +150,8 @@ def _match_args(instruction_id: int, text: str) -> list | None:
 
 
 def _notice_id(text: str) -> tuple[int | None, list]:
-    from vldrive import instructions as I
-    for nid in I.notice_ids():
+    from wire import instructions
+    for nid in instructions.notice_ids():
         args = _match_args(nid, text)
         if args is not None:
             return nid, args

@@ -280,7 +280,7 @@ def junction_outcome(sim, positions=None) -> dict | None:
 
 def _set_omp_policy() -> None:
     # before torch is first imported (no effect afterwards): idle OpenMP workers sleep
-    # instead of spinning against the simulator (see vldrive.cli.cmd_serve)
+    # instead of spinning against the simulator (see apps.cli.cmd_serve)
     if "torch" not in sys.modules:
         os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
@@ -408,7 +408,7 @@ def _drive(client, pairs, driver: str, instructions: str, sensor_spec, max_steps
         t0 = time.perf_counter()
         sim = VehicleSim(name, rs, sensor_spec, instructions=instructions, route_m=route_m)
         if driver == "expert":
-            extra = _drive_expert(sim, max_steps, controller=False)
+            extra = _drive_expert(sim, max_steps, controller=None)
         else:
             extra = _drive_model(client, sim, max_steps)
         res = sim.result()

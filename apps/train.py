@@ -3,11 +3,11 @@
 Two stages, as the paper's model is built (LMDrive's encoder pre-trained, then frozen):
 
 * ``--stage encoder`` — per-frame encoder pre-training: encoder + a command-conditioned
-  waypoint head (``vldrive.pretrain_head``), L1 to the waypoint targets, on random frames.
-* ``--stage lm`` — the VLDrive objective on clips (``vldrive.data.clips``):
+  waypoint head (``apps.pretrain_head``), L1 to the waypoint targets, on random frames.
+* ``--stage lm`` — the VLDrive objective on clips (``apps.data.clips``):
   L1(waypoints) + 0.2·CE(end) + λ1·L_prun + λ2·L_rec (``vldrive.losses``), training CCDP, MEFA,
   the LM and the heads. The encoder is frozen by default and read from the on-disk feature
-  cache (``vldrive.data.features``); ``--train-encoder`` trains it too, end to end (each clip
+  cache (``apps.data.features``); ``--train-encoder`` trains it too, end to end (each clip
   frame re-encoded every step: much slower).
 
 Both: AdamW, linear warm-up then cosine decay to ``min_lr_ratio``, gradient-norm clipping,
@@ -220,15 +220,15 @@ def train(c: TrainConfig, progress: bool = True, stop_at: int | None = None) -> 
     import numpy as np
     import torch
 
-    from .checkpoint import load_checkpoint, save_checkpoint
-    from .config import VLDriveConfig
-    from .data import lmdrive as L
+    from vldrive.checkpoint import load_checkpoint, save_checkpoint
+    from vldrive.config import VLDriveConfig
+    from .data import lmdrive
     from .data.clips import ClipSampler, load_entries
     from .data.frames import build_frame_store, to_encoder_inputs
-    from .losses import vldrive_loss
-    from .model import VLDrive
+    from vldrive.losses import vldrive_loss
+    from vldrive.model import VLDrive
     from .pretrain_head import CommandWaypointHead
-    from .tokenizer import default_tokenizer
+    from vldrive.tokenizer import default_tokenizer
 
     c.validate()
     torch.set_num_threads(c.threads or os.cpu_count() or 1)
@@ -248,7 +248,7 @@ def train(c: TrainConfig, progress: bool = True, stop_at: int | None = None) -> 
         model = VLDrive(VLDriveConfig.from_name(c.preset), with_reconstruction=(c.stage == "lm"))
         tok = default_tokenizer()
     if c.stage == "lm" and model.reconstructor is None:
-        from .pruning import TokenReconstructor
+        from vldrive.pruning import TokenReconstructor
         e = model.cfg.encoder
         model.reconstructor = TokenReconstructor(e.n_tokens, e.d_model, model.cfg.lm.hidden,
                                                  model.cfg.pruning)
@@ -260,7 +260,7 @@ def train(c: TrainConfig, progress: bool = True, stop_at: int | None = None) -> 
     head = CommandWaypointHead(cfg) if c.stage == "encoder" else None
 
     # data
-    from service.codec import SensorCodec
+    from vldrive.sensors import SensorCodec
     lut = SensorCodec(cfg).lut
     store = build_frame_store(c.data, cfg, workers=c.workers, progress=progress)
     train_routes = [i for i, r in enumerate(store.routes) if not _is_val(r.name, c.val_fraction)]
@@ -320,7 +320,7 @@ def train(c: TrainConfig, progress: bool = True, stop_at: int | None = None) -> 
             return {k: v / max(n, 1) for k, v in tot.items()} or {"waypoint_l1": float("nan")}
     else:
         entries = load_entries(c.data, store)
-        notices = L.read_notices(os.path.join(c.data, "notice_instruction_list.json"))
+        notices = lmdrive.read_notices(os.path.join(c.data, "notice_instruction_list.json"))
         tr_e = [e for e in entries if e["route_no"] in set(train_routes)]
         va_e = [e for e in entries if e["route_no"] in set(val_routes)]
         sampler = ClipSampler(tr_e, notices, c.clip_frames, cfg.lm_frame_stride, c.p_end)

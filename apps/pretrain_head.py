@@ -22,8 +22,8 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from .config import VLDriveConfig
-from .instructions import INSTRUCTIONS
+from vldrive.config import VLDriveConfig
+from wire.instructions import INSTRUCTIONS
 
 
 class CommandWaypointHead(nn.Module):

@@ -3,7 +3,7 @@
 Training reads each frame many times (encoder pre-training samples random frames every epoch,
 the feature cache encodes each once more). Decoding a frame — JPEG of four stacked views,
 resizes, crops, LiDAR filtering — costs more than a small encoder's forward, so it happens
-once, through the *serving* codec (`service.codec.SensorCodec`), and the result is stored:
+once, through the *serving* codec (`vldrive.sensors.SensorCodec`), and the result is stored:
 
 * per route ``<store>/<route_key>/``: ``front.npy`` (n, F, F, 3) uint8 and ``sides.npy``
   (n, 4, S, S, 3) uint8 (left, right, rear, center) — the codec's crops *before* ImageNet
@@ -11,7 +11,7 @@ once, through the *serving* codec (`service.codec.SensorCodec`), and the result 
   ``points.npy`` (P, 4) float16 and ``offsets.npy`` (n + 1,) int64 — the codec's filtered LiDAR,
   only the points inside the encoder's BEV range (the pillar net drops the others anyway);
   ``speed.npy`` (n,) float32; ``waypoints.npy`` (n, K, 2) float32 targets and
-  ``waypoint_valid.npy`` (n, K) bool (``vldrive.data.lmdrive.frame_targets``);
+  ``waypoint_valid.npy`` (n, K) bool (``apps.data.lmdrive.frame_targets``);
   ``instruction_id.npy`` (n,) int64 — the navigation instruction in force at each frame
   (−1 where none), the command of encoder pre-training; ``lane.npy`` (n, 2) float32 — the
   ego's [lateral offset (m), heading error (rad)] against the route, the encoder's auxiliary
@@ -35,7 +35,7 @@ import torch
 
 from vldrive.config import VLDriveConfig
 
-from . import lmdrive as L
+from . import lmdrive
 
 __all__ = ["FrameStore", "build_frame_store", "store_key", "to_encoder_inputs"]
 
@@ -58,7 +58,7 @@ def _route_key(route: str) -> str:
 def _nav_ids(entries: list[dict], route: str, n: int) -> np.ndarray:
     """Per frame: the instruction id of the latest navigation entry started at or before it."""
     ids = np.full(n, -1, dtype=np.int64)
-    for e in sorted((e for e in entries if L._norm(e["route_path"]) == route),
+    for e in sorted((e for e in entries if lmdrive._norm(e["route_path"]) == route),
                     key=lambda e: e["start_frame"]):
         iid = e.get("instruction_id")
         iid = int(iid) if isinstance(iid, (int, float)) and not isinstance(iid, bool) else -1
@@ -70,10 +70,10 @@ def _build_route(root: str, route: str, route_no: int, n: int, entries: list[dic
                  cfg: VLDriveConfig, out_dir: str, key: str, targets: str) -> None:
     from PIL import Image
 
-    from service.codec import FrameInput, SensorCodec, raw_image
+    from vldrive.sensors import FrameInput, SensorCodec, raw_image
     codec = SensorCodec(cfg)
     rdir = os.path.join(root, route)
-    m = L.read_measurements(os.path.join(rdir, "measurements_all.json"))
+    m = lmdrive.read_measurements(os.path.join(rdir, "measurements_all.json"))
     if len(m["theta"]) < n:
         raise ValueError(f"{rdir}/measurements_all.json: {len(m['theta'])} frames, "
                          f"dataset_index.txt says {n}")
@@ -88,7 +88,7 @@ def _build_route(root: str, route: str, route_no: int, n: int, entries: list[dic
         img_path = os.path.join(rdir, "rgb_full", f"{f:04d}.jpg")
         lidar_path = os.path.join(rdir, "lidar", f"{f:04d}.npy")
         with Image.open(img_path) as im:
-            views = L.split_rgb_full(im, cfg, img_path)
+            views = lmdrive.split_rgb_full(im, cfg, img_path)
         pts = np.load(lidar_path)
         if pts.ndim != 2 or pts.shape[1] != 4:
             raise ValueError(f"{lidar_path}: expected N x 4 points, got shape {pts.shape}")
@@ -107,7 +107,7 @@ def _build_route(root: str, route: str, route_no: int, n: int, entries: list[dic
                & (p[:, 1] >= e.lidar_y_range[0]) & (p[:, 1] < e.lidar_y_range[1]))
         pts_all.append(p[inr].astype(np.float16))
         offsets.append(offsets[-1] + int(inr.sum()))
-        wps[f], valid[f] = L.frame_targets(m, f, n, k, targets)
+        wps[f], valid[f] = lmdrive.frame_targets(m, f, n, k, targets)
     tmp = out_dir + ".tmp"
     os.makedirs(tmp, exist_ok=True)
     arrays = {"front": front, "sides": sides, "speed": np.maximum(m["speed"][:n], 0.0).astype(np.float32),
@@ -137,8 +137,8 @@ def build_frame_store(root: str, cfg: VLDriveConfig, out: str | None = None, wor
     built with the same key. Returns the opened store."""
     out = out or os.path.join(root, ".vldrive", f"frames-{store_key(cfg)}")
     key = store_key(cfg)
-    index = L.read_index(os.path.join(root, "dataset_index.txt"))
-    entries = L.read_navigation(os.path.join(root, "navigation_instruction_list.txt"))
+    index = lmdrive.read_index(os.path.join(root, "dataset_index.txt"))
+    entries = lmdrive.read_navigation(os.path.join(root, "navigation_instruction_list.txt"))
     os.makedirs(out, exist_ok=True)
     jobs = []
     for no, (route, n) in enumerate(index.items()):

@@ -1,4 +1,4 @@
-"""service.codec: payload validation, LMDrive pre-processing, LiDAR filtering, collation."""
+"""vldrive.sensors: payload validation, LMDrive pre-processing, LiDAR filtering, collation."""
 from __future__ import annotations
 
 import dataclasses
@@ -11,10 +11,10 @@ import pytest
 import torch
 from PIL import Image
 
-from service import codec as codec_mod
-from service.codec import (FrameInput, ImageInput, SensorCodec, center_crop_box, encode_jpeg,
+from vldrive import sensors as codec_mod
+from vldrive.sensors import (FrameInput, ImageInput, SensorCodec, center_crop_box, encode_jpeg,
                            encode_png, lidar_bytes, raw_image, resized_size)
-from service.errors import Code, ServiceError
+from vldrive.errors import FieldError
 from vldrive.config import VLDriveConfig
 from vldrive.encoder import LMDriveEncoder
 
@@ -122,11 +122,11 @@ def denormalise(t):
 
 
 def raises_invalid(fn, message, field=None):
-    with pytest.raises(ServiceError) as ei:
+    with pytest.raises(FieldError) as ei:
         fn()
     err = ei.value
-    assert err.code == Code.INVALID_ARGUMENT
-    assert err.message == message
+    assert isinstance(err, ValueError)           # the core's errors are ValueErrors
+    assert err.message == message == str(err)
     if field is not None:
         assert err.field == field
     return err
@@ -559,13 +559,13 @@ def test_validation_happens_before_decoding(lm, lm_good, monkeypatch):
     assert loads == []
 
 
-def test_service_error_shape(lm, lm_good):
+def test_field_error_shape(lm, lm_good):
+    # the core's error names the field; the service maps it to 422 INVALID_ARGUMENT with the
+    # same field and message (tests/test_service_rest.py, tests/test_service_grpc.py)
     cams, pts = lm_good
     err = raises_invalid(lambda: lm.decode(frame(cams, pts, speed=-1.0), 0),
-                         "speed: must be >= 0, got -1.0")
-    assert err.http_status == 422
-    assert err.to_dict() == {"code": "INVALID_ARGUMENT", "message": "speed: must be >= 0, got -1.0",
-                             "field": "speed"}
+                         "speed: must be >= 0, got -1.0", field="speed")
+    assert (err.field, err.message) == ("speed", "speed: must be >= 0, got -1.0")
 
 
 # --- helpers and module hygiene -------------------------------------------------------------
