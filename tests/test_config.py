@@ -1,4 +1,5 @@
 """Configs: presets, validation naming the bad field, JSON round trip, parameter counts."""
+import dataclasses
 import json
 import subprocess
 import sys
@@ -92,3 +93,36 @@ def test_info_counts_match_allocated_model():
     text = subprocess.run([sys.executable, "-m", "apps.cli", "info", "--preset", "vldrive-tiny"],
                           capture_output=True, text=True, check=True).stdout
     assert "serving total" in text and "encoder" in text
+
+
+# --- presets as deltas of one base -----------------------------------------------------------
+
+def test_shipped_checkpoint_config_is_the_mini_preset():
+    # the delta form must rebuild exactly the config the shipped model was trained with
+    import json
+    from pathlib import Path
+    ck = Path(__file__).resolve().parents[1] / "checkpoints" / "vldrive-mini" / "config.json"
+    shipped = json.loads(ck.read_text())["config"]
+    assert json.loads(json.dumps(VLDriveConfig.from_name("vldrive-mini").to_dict())) == shipped
+
+
+def test_derive_changes_only_the_named_fields():
+    from vldrive.config import derive
+    base = VLDriveConfig.from_name("vldrive-small")
+    d = derive(base, "x", encoder={"bev_pool": 5}, frame_window=7)
+    assert d.name == "x" and d.frame_window == 7 and d.encoder.bev_pool == 5
+    assert base.encoder.bev_pool == 10                     # the base is not modified
+    for comp in ("pruning", "mefa", "lm", "heads", "loss", "sensors"):
+        assert getattr(d, comp) == getattr(base, comp)
+    assert dataclasses.replace(d.encoder, bev_pool=10) == base.encoder
+    with pytest.raises(TypeError):
+        derive(base, "y", lm={"no_such_field": 1})
+
+
+def test_paper_presets_are_the_base():
+    # every dataclass default is the paper's model: TinyLLaMA, R = 0.3, Z = 10, BERT Q-Former
+    t = VLDriveConfig.from_name("vldrive-tinyllama")
+    assert dataclasses.replace(t, name="custom") == VLDriveConfig()
+    s = VLDriveConfig.from_name("vldrive-llama-star")
+    assert (s.lm.hidden, s.lm.n_layers, s.lm.n_kv_heads, s.lm.ffn_dim) == (4096, 4, 32, 11008)
+    assert (s.pruning, s.mefa, s.encoder) == (t.pruning, t.mefa, t.encoder)

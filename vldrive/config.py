@@ -295,47 +295,51 @@ class VLDriveConfig:
 
 
 # --- presets ---------------------------------------------------------------------------------
+# One base, the paper's model (every dataclass default: LMDrive's encoder, R = 0.3, Z = 10, a
+# BERT-base Q-Former, TinyLLaMA), and each preset a delta of the base or of another preset: a
+# preset names only what it changes, so what two presets share is written once.
 
-def _tiny() -> VLDriveConfig:
-    # Same structure as the paper model, every width shrunk: a step takes milliseconds on CPU.
-    return VLDriveConfig(
-        name="vldrive-tiny",
-        encoder=EncoderConfig(front_size=64, side_size=32, stem_width=8, layers=(1, 1, 1, 1),
-                              base_width=8, d_model=32, n_heads=4, ffn_dim=64, enc_layers=1,
-                              dec_layers=1, pixels_per_meter=2.0, pillar_channels=8,
-                              lidar_channels=(8, 16, 16), bev_crop=5, bev_pool=4,
-                              max_points=40000),
-        pruning=PruningConfig(keep_ratio=0.3, min_keep=3, rec_layers=4, rec_heads=4,
-                              rec_ffn_dim=64),
-        mefa=MEFAConfig(memory_frames=10, te_hidden=32, qformer_hidden=48, qformer_layers=2,
-                        qformer_heads=4, qformer_ffn_dim=96),
-        lm=LMConfig(vocab_size=512, hidden=64, n_layers=2, n_heads=4, n_kv_heads=2, ffn_dim=128,
-                    max_text_tokens=128),
-        sensors=SensorConfig(front_width=200, front_height=150, front_resize=73, side_width=100,
-                             side_height=75, side_resize=37),
-        frame_window=40, lm_frame_stride=2,
-    )
+_COMPONENTS = ("encoder", "pruning", "mefa", "lm", "heads", "loss", "sensors")
+
+
+def derive(base: VLDriveConfig, name: str, **changes: Any) -> VLDriveConfig:
+    """``base`` with ``changes`` applied: a component given as a dict replaces only the fields
+    it names (``encoder={"d_model": 128}``); other keys replace top-level fields."""
+    kwargs: dict[str, Any] = {"name": name}
+    for key, value in changes.items():
+        if key in _COMPONENTS and isinstance(value, dict):
+            value = dataclasses.replace(getattr(base, key), **value)
+        kwargs[key] = value
+    return dataclasses.replace(base, **kwargs)
+
+
+def _tinyllama() -> VLDriveConfig:
+    return derive(VLDriveConfig(), "vldrive-tinyllama")
+
+
+def _llama_star() -> VLDriveConfig:
+    # the paper's LLaMA* (4 LLaMA-7B-wide layers, full multi-head K/V)
+    return derive(_tinyllama(), "vldrive-llama-star",
+                  lm={"hidden": 4096, "n_layers": 4, "n_kv_heads": 32, "ffn_dim": 11008,
+                      "norm_eps": 1e-6})
 
 
 def _small() -> VLDriveConfig:
-    # The CPU serving default: LMDrive's token layout (106 × 256) from a reduced encoder
-    # (smaller crops and LiDAR grid) feeding a 4-layer 512-wide LM; real time on 2 cores.
-    return VLDriveConfig(
-        name="vldrive-small",
-        encoder=EncoderConfig(front_size=128, side_size=64, stem_width=16, layers=(1, 1, 1, 1),
-                              base_width=16, d_model=128, n_heads=4, ffn_dim=256, enc_layers=1,
-                              dec_layers=2, pixels_per_meter=2.0, pillar_channels=16,
-                              lidar_channels=(16, 32, 32), bev_crop=5, bev_pool=10),
-        pruning=PruningConfig(keep_ratio=0.3, min_keep=8, rec_layers=4, rec_heads=4,
-                              rec_ffn_dim=256),
-        mefa=MEFAConfig(memory_frames=10, te_hidden=128, qformer_hidden=256, qformer_layers=4,
-                        qformer_heads=4, qformer_ffn_dim=512),
-        lm=LMConfig(vocab_size=512, hidden=512, n_layers=4, n_heads=8, n_kv_heads=2,
-                    ffn_dim=1376, max_text_tokens=256),
-        sensors=SensorConfig(front_width=400, front_height=300, front_resize=146, side_width=200,
-                             side_height=150, side_resize=73),
-        frame_window=40, lm_frame_stride=2,
-    )
+    # The CPU serving size: LMDrive's token layout (106 × 256 → 128-wide here) from a reduced
+    # encoder (smaller crops and LiDAR grid) feeding a 4-layer 512-wide LM; real time on 2 cores.
+    return derive(
+        VLDriveConfig(), "vldrive-small",
+        encoder={"front_size": 128, "side_size": 64, "stem_width": 16, "layers": (1, 1, 1, 1),
+                 "base_width": 16, "d_model": 128, "n_heads": 4, "ffn_dim": 256,
+                 "dec_layers": 2, "pixels_per_meter": 2.0, "pillar_channels": 16,
+                 "lidar_channels": (16, 32, 32)},
+        pruning={"rec_heads": 4, "rec_ffn_dim": 256},
+        mefa={"te_hidden": 128, "qformer_hidden": 256, "qformer_layers": 4, "qformer_heads": 4,
+              "qformer_ffn_dim": 512},
+        lm={"vocab_size": 512, "hidden": 512, "n_layers": 4, "n_heads": 8, "n_kv_heads": 2,
+            "ffn_dim": 1376},
+        sensors={"front_width": 400, "front_height": 300, "front_resize": 146,
+                 "side_width": 200, "side_height": 150, "side_resize": 73})
 
 
 def _mini() -> VLDriveConfig:
@@ -344,49 +348,32 @@ def _mini() -> VLDriveConfig:
     # 40-frame training clip is ~450 LM tokens and the whole model is < 25 MB in fp32.
     # Encoder dropout off: with attention dropout the attention cannot take the fused SDPA
     # kernel, and the training step was 1.75× slower (1.74 → 0.99 s per 32 frames).
-    return VLDriveConfig(
-        name="vldrive-mini",
-        encoder=EncoderConfig(front_size=128, side_size=64, stem_width=16, layers=(1, 1, 1, 1),
-                              base_width=16, d_model=128, n_heads=4, ffn_dim=256, enc_layers=1,
-                              dec_layers=2, dropout=0.0, pixels_per_meter=2.0,
-                              pillar_channels=16, lidar_channels=(16, 32, 32), bev_crop=5,
-                              bev_pool=5),
-        pruning=PruningConfig(keep_ratio=0.3, min_keep=6, rec_layers=2, rec_heads=4,
-                              rec_ffn_dim=256),
-        mefa=MEFAConfig(memory_frames=10, te_hidden=128, qformer_hidden=192, qformer_layers=2,
-                        qformer_heads=4, qformer_ffn_dim=384),
-        lm=LMConfig(vocab_size=512, hidden=256, n_layers=4, n_heads=8, n_kv_heads=2,
-                    ffn_dim=688, max_text_tokens=256),
-        sensors=SensorConfig(front_width=400, front_height=300, front_resize=146, side_width=200,
-                             side_height=150, side_resize=73),
+    small = _small()
+    return derive(
+        small, "vldrive-mini",
+        encoder={"dropout": 0.0, "bev_pool": 5},
+        pruning={"min_keep": 6, "rec_layers": 2},
+        mefa={"qformer_hidden": 192, "qformer_layers": 2, "qformer_ffn_dim": 384},
+        lm={"hidden": 256, "ffn_dim": 688},
         # 20 LM frames (4 s) of context: what the default model is trained on (make model)
-        frame_window=20, lm_frame_stride=2,
-    )
+        frame_window=20)
 
 
-def _paper_connector() -> tuple[PruningConfig, MEFAConfig]:
-    # R = 0.3, Z = 10, LMDrive-size Q-Former (BERT-base: 768 hidden, 12 layers, xattn every 2nd)
-    return (PruningConfig(keep_ratio=0.3, min_keep=8, rec_layers=4, rec_heads=8, rec_ffn_dim=1024),
-            MEFAConfig(memory_frames=10, te_hidden=512, qformer_hidden=768, qformer_layers=12,
-                       qformer_heads=12, qformer_ffn_dim=3072, cross_attention_freq=2))
-
-
-def _llama_star() -> VLDriveConfig:
-    pruning, mefa = _paper_connector()
-    return VLDriveConfig(
-        name="vldrive-llama-star", encoder=EncoderConfig(), pruning=pruning, mefa=mefa,
-        lm=LMConfig(vocab_size=32000, hidden=4096, n_layers=4, n_heads=32, n_kv_heads=32,
-                    ffn_dim=11008, rope_theta=10000.0, norm_eps=1e-6),
-    )
-
-
-def _tinyllama() -> VLDriveConfig:
-    pruning, mefa = _paper_connector()
-    return VLDriveConfig(
-        name="vldrive-tinyllama", encoder=EncoderConfig(), pruning=pruning, mefa=mefa,
-        lm=LMConfig(vocab_size=32000, hidden=2048, n_layers=22, n_heads=32, n_kv_heads=4,
-                    ffn_dim=5632, rope_theta=10000.0, norm_eps=1e-5),
-    )
+def _tiny() -> VLDriveConfig:
+    # Same structure as the paper model, every width shrunk: a step takes milliseconds on CPU.
+    return derive(
+        VLDriveConfig(), "vldrive-tiny",
+        encoder={"front_size": 64, "side_size": 32, "stem_width": 8, "layers": (1, 1, 1, 1),
+                 "base_width": 8, "d_model": 32, "n_heads": 4, "ffn_dim": 64, "dec_layers": 1,
+                 "pixels_per_meter": 2.0, "pillar_channels": 8, "lidar_channels": (8, 16, 16),
+                 "bev_pool": 4},
+        pruning={"min_keep": 3, "rec_heads": 4, "rec_ffn_dim": 64},
+        mefa={"te_hidden": 32, "qformer_hidden": 48, "qformer_layers": 2, "qformer_heads": 4,
+              "qformer_ffn_dim": 96},
+        lm={"vocab_size": 512, "hidden": 64, "n_layers": 2, "n_heads": 4, "n_kv_heads": 2,
+            "ffn_dim": 128, "max_text_tokens": 128},
+        sensors={"front_width": 200, "front_height": 150, "front_resize": 73,
+                 "side_width": 100, "side_height": 75, "side_resize": 37})
 
 
 PRESETS = {
