@@ -1,7 +1,8 @@
 """gRPC transport: a thin servicer over the engine, health service and reflection on.
 
-Errors are mapped once (`_call`): a ServiceError aborts the RPC with its status. In the `Drive`
-stream a rejected frame is answered in-band (StepResponse.error) and the stream goes on; only
+Errors are mapped once (`_abort`): a ServiceError aborts the RPC with its status and the rich
+details of wire/status.py (code, field, retry-after). In the `Drive` stream a rejected frame is
+answered in-band (StepResponse.error, the same fields) and the stream goes on; only
 session-level failures (unknown session, wrong key) end it.
 """
 from __future__ import annotations
@@ -16,13 +17,20 @@ from grpc_reflection.v1alpha import reflection
 from wire.v1 import policy_pb2 as pb
 from wire.v1 import policy_pb2_grpc as pb_grpc
 
-from . import pbconvert
+from wire import status as wire_status
+from wire.errors import Code, ServiceError, invalid
+
+from . import messages
 from .engine import Engine, model_info
-from wire.errors import Code, ServiceError
 from .sessions import key_matches, owner_of
 
 log = logging.getLogger("vldrive.grpc")
 SERVICE = "vldrive.v1.Policy"
+
+
+def _abort(context, e: ServiceError):
+    """End the RPC with the error's status, message and rich details (raises)."""
+    context.abort_with_status(wire_status.to_grpc_status(e))
 
 
 class PolicyServicer(pb_grpc.PolicyServicer):
@@ -50,49 +58,47 @@ class PolicyServicer(pb_grpc.PolicyServicer):
             return out
         except ServiceError as e:
             self.engine.metrics.requests.labels("grpc", name, e.grpc_status.name).inc()
-            if e.retry_after_s is not None:
-                context.set_trailing_metadata((("retry-after", str(max(1, round(e.retry_after_s)))),))
-            context.abort(e.grpc_status, e.message)
+            _abort(context, e)
 
     # -- unary
     def CreateSession(self, request, context):
-        return self._call("CreateSession", context, lambda owner: pbconvert.session_msg(
+        return self._call("CreateSession", context, lambda owner: messages.session_msg(
             self.engine.create_session(owner, request.vehicle_id, bytes(request.instruction),
                                        request.options.frame_window,
                                        request.options.lm_frame_stride)))
 
     def GetSession(self, request, context):
-        return self._call("GetSession", context, lambda owner: pbconvert.session_msg(
+        return self._call("GetSession", context, lambda owner: messages.session_msg(
             self.engine.get_session(request.session_id, owner)))
 
     def CloseSession(self, request, context):
-        return self._call("CloseSession", context, lambda owner: pb.CloseSessionResponse(
-            **self.engine.close_session(request.session_id, owner)))
+        return self._call("CloseSession", context, lambda owner: messages.close_msg(
+            self.engine.close_session(request.session_id, owner)))
 
     def SetInstruction(self, request, context):
-        return self._call("SetInstruction", context, lambda owner: pbconvert.session_msg(
+        return self._call("SetInstruction", context, lambda owner: messages.session_msg(
             self.engine.set_instruction(request.session_id, owner, bytes(request.instruction))))
 
     def AddNotice(self, request, context):
-        return self._call("AddNotice", context, lambda owner: pbconvert.session_msg(
+        return self._call("AddNotice", context, lambda owner: messages.session_msg(
             self.engine.add_notice(request.session_id, owner, bytes(request.notice))))
 
     def Step(self, request, context):
         def run(owner):
-            fut = self.engine.step(request.session_id, owner, pbconvert.step_input(request))
-            return pbconvert.step_response(fut.result())
+            fut = self.engine.step(request.session_id, owner, messages.step_input(request))
+            return messages.step_response(fut.result())
         return self._call("Step", context, run)
 
     def GetModel(self, request, context):
         return self._call("GetModel", context,
-                          lambda owner: pbconvert.model_info_msg(model_info(self.engine)))
+                          lambda owner: messages.model_info_msg(model_info(self.engine)))
 
     # -- stream
     def Drive(self, request_iterator, context):
         try:
             owner = self._owner(context)
         except ServiceError as e:
-            context.abort(e.grpc_status, e.message)
+            _abort(context, e)
         session_id = None
         for req in request_iterator:
             if session_id is None:
@@ -100,24 +106,23 @@ class PolicyServicer(pb_grpc.PolicyServicer):
                 try:
                     self.engine.get_session(session_id, owner)
                 except ServiceError as e:
-                    context.abort(e.grpc_status, e.message)
+                    _abort(context, e)
             elif req.session_id and req.session_id != session_id:
                 yield pb.StepResponse(session_id=session_id, frame_index=req.frame_index,
-                                      error=pb.Error(code="INVALID_ARGUMENT", field="session_id",
-                                                     message="session_id: one session per stream"))
+                                      error=wire_status.error_msg(
+                                          invalid("session_id", "one session per stream")))
                 continue
             try:
-                fut = self.engine.step(session_id, owner, pbconvert.step_input(req))
-                out = pbconvert.step_response(fut.result())
+                fut = self.engine.step(session_id, owner, messages.step_input(req))
+                out = messages.step_response(fut.result())
                 self.engine.metrics.requests.labels("grpc", "Drive", "OK").inc()
                 yield out
             except ServiceError as e:
                 self.engine.metrics.requests.labels("grpc", "Drive", e.grpc_status.name).inc()
                 if e.code == Code.NOT_FOUND:          # the session is gone: end the stream
-                    context.abort(e.grpc_status, e.message)
+                    _abort(context, e)
                 yield pb.StepResponse(session_id=session_id, frame_index=req.frame_index,
-                                      error=pb.Error(code=e.grpc_status.name, message=e.message,
-                                                     field=e.field or ""))
+                                      error=wire_status.error_msg(e))
 
 
 def build_server(engine: Engine, address: str, max_workers: int = 64) -> tuple[grpc.Server, int,

@@ -1,46 +1,65 @@
 """REST transport (FastAPI): decode → engine → encode; errors mapped once.
 
-Bodies are JSON (binary payloads base64) or `application/x-protobuf` carrying the gRPC
-messages (answers then come back as protobuf too), so frames need not be inflated.
+Bodies are the wire messages of protos/vldrive/v1/policy.proto, as JSON (protobuf's canonical
+JSON mapping, wire/jsonmap.py: binary payloads base64) or as `application/x-protobuf` (answers
+then come back as protobuf too), so frames need not be inflated. The OpenAPI document is
+generated from the same descriptors (wire/openapi.py).
 """
 from __future__ import annotations
 
 import asyncio
 import logging
-import json
 
 from fastapi import FastAPI, Request
 from fastapi.concurrency import run_in_threadpool
 from fastapi.exceptions import RequestValidationError
+from fastapi.openapi.utils import get_openapi
 from fastapi.responses import JSONResponse, Response
 from google.protobuf.message import DecodeError
-from pydantic import ValidationError
 
+from wire import jsonmap, openapi
+from wire import status as wire_status
+from wire.errors import Code, ServiceError, invalid
 from wire.v1 import policy_pb2 as pb
 
-from . import pbconvert
+from . import messages
 from .engine import Engine, model_info
-from wire.errors import Code, ServiceError, invalid
 from .metrics import CONTENT_TYPE_LATEST
-from .schemas import (CloseJSON, CreateSessionJSON, ErrorJSON, SessionJSON, StepJSON,
-                      StepResponseJSON, TextJSON)
 from .sessions import key_matches, owner_of
 
 log = logging.getLogger("vldrive.rest")
 PROTO = "application/x-protobuf"
-_ERRORS = {s: {"model": ErrorJSON} for s in (401, 404, 409, 413, 422, 429, 503, 504)}
+JSON = "application/json"
+_ERRORS = {401: "missing or wrong API key", 404: "no such session",
+           409: "frame index not increasing (FAILED_PRECONDITION) or another request for the "
+                "session in flight (ABORTED)", 413: "body over the limit",
+           422: "invalid argument (the message and `field` name it)",
+           429: "session limit or queue full (Retry-After)", 503: "draining",
+           504: "the step could not start before its deadline"}
+_ERROR_RESPONSES = {s: openapi.error_response(d) for s, d in _ERRORS.items()}
 
 
-def _error_response(e: ServiceError) -> JSONResponse:
+def _error_response(e: ServiceError) -> Response:
     headers = {}
     if e.retry_after_s is not None:
-        headers["Retry-After"] = str(max(1, round(e.retry_after_s)))
-    return JSONResponse({"error": e.to_dict()}, status_code=e.http_status, headers=headers)
+        headers["Retry-After"] = wire_status.retry_after_header(e.retry_after_s)
+    return Response(jsonmap.to_json(wire_status.error_response(e)), status_code=e.http_status,
+                    headers=headers, media_type=JSON)
 
 
 def _wants_proto(request: Request) -> bool:
     return (request.headers.get("content-type", "").startswith(PROTO)
             or PROTO in request.headers.get("accept", ""))
+
+
+def _doc(summary: str, answer: type, request: type | None = None, required: bool = True,
+         status: int = 200, answer_text: str = "the answer") -> dict:
+    """Route keywords: the OpenAPI operation, its bodies from the wire messages."""
+    extra: dict = {"responses": {str(status): openapi.response(answer, answer_text)}}
+    if request is not None:
+        extra["requestBody"] = openapi.request_body(request, required)
+    return {"summary": summary, "responses": _ERROR_RESPONSES, "status_code": status,
+            "openapi_extra": extra}
 
 
 def create_app(engine: Engine) -> FastAPI:
@@ -50,6 +69,17 @@ def create_app(engine: Engine) -> FastAPI:
                   description="Stateful driving sessions: open a session with an instruction, "
                               "stream sensor frames, get waypoints and controls back.")
     app.state.engine = engine
+
+    def document() -> dict:
+        # paths from the routes, every schema from the .proto's descriptors
+        if app.openapi_schema is None:
+            doc = get_openapi(title=app.title, version=app.version,
+                              description=app.description, routes=app.routes)
+            doc.setdefault("components", {})["schemas"] = {
+                **doc.get("components", {}).get("schemas", {}), **openapi.schemas()}
+            app.openapi_schema = doc
+        return app.openapi_schema
+    app.openapi = document
 
     @app.middleware("http")
     async def guard(request: Request, call_next):
@@ -96,13 +126,13 @@ def create_app(engine: Engine) -> FastAPI:
         loc = ".".join(str(x) for x in err["loc"] if x not in ("body",)) or "body"
         return _error_response(invalid(loc, err["msg"]))
 
-    async def body(request: Request, model, message):
-        """→ (pydantic model or None, protobuf message or None) from either body format.
-        Parsing (JSON, base64, validation: ~2 ms for a frame) runs off the event loop."""
+    async def body(request: Request, message):
+        """→ the request's `message`, from either body format. Parsing (JSON, base64,
+        checks: a few ms for a frame) runs off the event loop."""
         ctype = request.headers.get("content-type", "")
         proto = ctype.startswith(PROTO)
-        if ctype and not proto and ctype.split(";")[0].strip().lower() != "application/json":
-            raise invalid("content-type", f"must be application/json or {PROTO}, got {ctype!r}")
+        if ctype and not proto and ctype.split(";")[0].strip().lower() != JSON:
+            raise invalid("content-type", f"must be {JSON} or {PROTO}, got {ctype!r}")
         # read incrementally and stop at the limit: a chunked body carries no Content-Length
         # for the guard to check, and reading 400 MB whole before refusing it costs 400 MB
         chunks, n = [], 0
@@ -113,126 +143,80 @@ def create_app(engine: Engine) -> FastAPI:
                                    f"{settings.max_body_bytes} bytes (the limit)")
             chunks.append(chunk)
         raw = b"".join(chunks)
-        return await run_in_threadpool(parse_body, raw, proto, model, message)
+        return await run_in_threadpool(parse_body, raw, proto, message)
 
-    def parse_body(raw: bytes, proto: bool, model, message):
+    def parse_body(raw: bytes, proto: bool, message):
         if proto:
             msg = message()
             try:
                 msg.ParseFromString(raw)
             except DecodeError as e:
                 raise invalid("body", f"not a valid {message.DESCRIPTOR.full_name}: {e}") from None
-            return None, msg
-        try:
-            data = json.loads(raw or b"{}")
-        except (json.JSONDecodeError, UnicodeDecodeError) as e:
-            raise invalid("body", f"not valid JSON: {e}") from None
-        except RecursionError:
-            raise invalid("body", "not valid JSON: nested too deeply") from None
-        except ValueError as e:              # e.g. an integer of more than 4300 digits
-            raise invalid("body", f"not valid JSON: {e}") from None
-        try:
-            return model.model_validate(data), None
-        except ValidationError as e:
-            err = e.errors()[0]
-            loc = ".".join(str(x) for x in err["loc"]) or "body"
-            raise invalid(loc, err["msg"]) from None
+            return msg
+        return jsonmap.parse(raw, message)
 
-    def reply(request: Request, d: dict, to_msg):
+    def reply(request: Request, msg, status: int = 200) -> Response:
         if _wants_proto(request):
-            return Response(to_msg(d).SerializeToString(), media_type=PROTO)
-        return d
+            return Response(msg.SerializeToString(), status_code=status, media_type=PROTO)
+        return Response(jsonmap.to_json(msg), status_code=status, media_type=JSON)
 
     # ------------------------------------------------------------------ routes
-    @app.post("/v1/sessions", response_model=SessionJSON, responses=_ERRORS, status_code=201,
-              summary="Open a session", openapi_extra={"requestBody": {"content": {
-                  "application/json": {"schema": CreateSessionJSON.model_json_schema()},
-                  PROTO: {"schema": {"type": "string", "format": "binary",
-                                     "description": "vldrive.v1.CreateSessionRequest"}}},
-                  "required": False}})
+    @app.post("/v1/sessions", **_doc("Open a session", pb.Session, pb.CreateSessionRequest,
+                                     required=False, status=201,
+                                     answer_text="the new session"))
     async def create_session(request: Request):
-        j, m = await body(request, CreateSessionJSON, pb.CreateSessionRequest)
-        if m is not None:
-            args = (m.vehicle_id, bytes(m.instruction), m.options.frame_window,
-                    m.options.lm_frame_stride)
-        else:
-            args = (j.vehicle_id, j.instruction, j.options.frame_window,
-                    j.options.lm_frame_stride)
-        d = await run_in_threadpool(engine.create_session, request.state.owner, *args)
-        r = reply(request, d, pbconvert.session_msg)
-        if isinstance(r, dict):
-            return JSONResponse(r, status_code=201)
-        r.status_code = 201
-        return r
+        m = await body(request, pb.CreateSessionRequest)
+        d = await run_in_threadpool(engine.create_session, request.state.owner, m.vehicle_id,
+                                    bytes(m.instruction), m.options.frame_window,
+                                    m.options.lm_frame_stride)
+        return reply(request, messages.session_msg(d), 201)
 
-    @app.get("/v1/sessions/{session_id}", response_model=SessionJSON, responses=_ERRORS,
-             summary="Session state summary")
+    @app.get("/v1/sessions/{session_id}", **_doc("Session state summary", pb.Session))
     async def get_session(session_id: str, request: Request):
-        return reply(request, engine.get_session(session_id, request.state.owner),
-                     pbconvert.session_msg)
+        return reply(request, messages.session_msg(
+            engine.get_session(session_id, request.state.owner)))
 
-    @app.delete("/v1/sessions/{session_id}", response_model=CloseJSON, responses=_ERRORS,
-                summary="Close a session")
+    @app.delete("/v1/sessions/{session_id}", **_doc("Close a session", pb.CloseSessionResponse))
     async def close_session(session_id: str, request: Request):
-        d = engine.close_session(session_id, request.state.owner)
-        return reply(request, d, lambda x: pb.CloseSessionResponse(**x))
+        return reply(request, messages.close_msg(
+            engine.close_session(session_id, request.state.owner)))
 
     async def text_op(request: Request, session_id: str, kind: str):
-        j, m = await body(request, TextJSON,
-                          pb.SetInstructionRequest if kind == "instruction" else pb.AddNoticeRequest)
-        if m is not None:
-            raw = bytes(getattr(m, kind))
-        else:
-            raw = getattr(j, kind)
-            if raw is None:
-                raise invalid(kind, "field required")
+        # the session is the URL's; a session_id in the body is ignored
+        m = await body(request, pb.SetInstructionRequest if kind == "instruction"
+                       else pb.AddNoticeRequest)
         fn = engine.set_instruction if kind == "instruction" else engine.add_notice
-        d = await run_in_threadpool(fn, session_id, request.state.owner, raw)
-        return reply(request, d, pbconvert.session_msg)
+        d = await run_in_threadpool(fn, session_id, request.state.owner, bytes(getattr(m, kind)))
+        return reply(request, messages.session_msg(d))
 
-    text_body = lambda name, msg: {"requestBody": {"content": {  # noqa: E731
-        "application/json": {"schema": {"type": "object", "required": [name],
-                                        "properties": {name: {"type": "string"}}}},
-        PROTO: {"schema": {"type": "string", "format": "binary", "description": msg}}},
-        "required": True}}
-
-    @app.post("/v1/sessions/{session_id}/instruction", response_model=SessionJSON,
-              responses=_ERRORS, summary="Set a new navigation instruction (clears the LM's "
-              "frame cache, keeps the memory bank)",
-              openapi_extra=text_body("instruction", "vldrive.v1.SetInstructionRequest"))
+    @app.post("/v1/sessions/{session_id}/instruction",
+              **_doc("Set a new navigation instruction (clears the LM's frame cache, keeps the "
+                     "memory bank)", pb.Session, pb.SetInstructionRequest))
     async def set_instruction(session_id: str, request: Request):
         return await text_op(request, session_id, "instruction")
 
-    @app.post("/v1/sessions/{session_id}/notice", response_model=SessionJSON, responses=_ERRORS,
-              summary="Add a notice", openapi_extra=text_body("notice",
-                                                              "vldrive.v1.AddNoticeRequest"))
+    @app.post("/v1/sessions/{session_id}/notice",
+              **_doc("Add a notice", pb.Session, pb.AddNoticeRequest))
     async def add_notice(session_id: str, request: Request):
         return await text_op(request, session_id, "notice")
 
-    @app.post("/v1/sessions/{session_id}/steps", response_model=StepResponseJSON,
-              responses=_ERRORS, summary="Step one sensor frame",
-              openapi_extra={"requestBody": {"content": {
-                  "application/json": {"schema": StepJSON.model_json_schema(
-                      ref_template="#/components/schemas/{model}")},
-                  PROTO: {"schema": {"type": "string", "format": "binary",
-                                     "description": "vldrive.v1.StepRequest"}}},
-                  "required": True}})
+    @app.post("/v1/sessions/{session_id}/steps",
+              **_doc("Step one sensor frame", pb.StepResponse, pb.StepRequest,
+                     answer_text="waypoints, controls and timings of this frame"))
     async def step(session_id: str, request: Request):
         engine.check_room()                      # a full queue refuses before the body is read
-        j, m = await body(request, StepJSON, pb.StepRequest)
+        m = await body(request, pb.StepRequest)
+
         def submit():
-            inp = pbconvert.step_input(m) if m is not None else j.to_input()
-            return engine.step(session_id, request.state.owner, inp)
+            return engine.step(session_id, request.state.owner, messages.step_input(m))
         fut = await run_in_threadpool(submit)
         # the step completes (or is dropped) as a whole even if this client goes away
         outcome = await asyncio.wrap_future(fut)
-        if _wants_proto(request):
-            return Response(pbconvert.step_response(outcome).SerializeToString(), media_type=PROTO)
-        return outcome.to_dict()
+        return reply(request, messages.step_response(outcome))
 
-    @app.get("/v1/model", summary="Preset, sensor spec and limits")
-    async def get_model():
-        return model_info(engine)
+    @app.get("/v1/model", **_doc("Preset, sensor spec and limits", pb.ModelInfo))
+    async def get_model(request: Request):
+        return reply(request, messages.model_info_msg(model_info(engine)))
 
     @app.get("/livez", summary="The process is up")
     async def livez():
@@ -243,7 +227,7 @@ def create_app(engine: Engine) -> FastAPI:
         if engine.ready.is_set() and not engine.draining:
             return {"status": "ready", "preset": engine.model.cfg.name}
         return JSONResponse({"status": "draining" if engine.draining else "starting"},
-                            status_code=503)
+                            status_code=503)           # (probes, not API messages)
 
     @app.get("/metrics", summary="Prometheus metrics")
     async def prom():

@@ -198,9 +198,13 @@ def _bad_frames():
         ("speed nan", setk("speed", math.nan), "speed: must be finite, got nan"),
         ("speed inf", setk("speed", math.inf), "speed: must be finite, got inf"),
         ("negative speed", setk("speed", -1.0), "speed: must be >= 0, got -1.0"),
-        # finite but absurd: once overflowed float32 inside the model and poisoned the session
-        ("speed 1e30", setk("speed", 1e30), "speed: must be <= 100 m/s, got 1e+30"),
-        ("speed 1e39", setk("speed", 1e39), "speed: must be <= 100 m/s, got 1e+39"),
+        # finite but absurd: once overflowed float32 inside the model and poisoned the session.
+        # speed is the proto's float32, so 1e30 arrives as the float32 nearest to it (as over
+        # gRPC), and 1e39 does not fit one at all (the JSON mapping refuses it)
+        ("speed 1e30", setk("speed", 1e30),
+         "speed: must be <= 100 m/s, got 1.0000000150474662e+30"),
+        ("speed 1e39", setk("speed", 1e39),
+         "speed: 1e+39 is out of range for float32 (|value| <= 3.4e38)"),
         ("lidar 3e38", setk("lidar", base64.b64encode(huge_lidar.tobytes()).decode()),
          "lidar: value out of range in point 2 (|x|, |y|, |z|, |intensity| must be <= 1000)"),
         ("empty instruction", setk("instruction", "   "), "instruction: must not be empty"),
@@ -210,8 +214,9 @@ def _bad_frames():
          "frame_index: Input should be a valid integer"),
         ("frame_index 2^63", setk("frame_index", 2 ** 63),
          "frame_index: Input should be less than or equal to 9223372036854775807"),
+        # text travels as the message's UTF-8 bytes (as over protobuf): the size is in bytes
         ("huge instruction", setk("instruction", "a" * 100_000),
-         "instruction: too long (100000 characters; 128 tokens are at most 2688 characters)"),
+         "instruction: too long (100000 bytes; 128 tokens are at most 2688 characters)"),
         ("long instruction", setk("instruction", "turn left " * 200),
          lambda m: m.startswith("instruction: too long (")),
         ("non-utf8 notice", setk("notice", "bad \udc80 text"), "notice: not valid UTF-8"),
@@ -506,9 +511,9 @@ def test_metrics_openapi_model(client):
     step_body = paths["/v1/sessions/{session_id}/steps"]["post"]["requestBody"]["content"]
     assert PROTO in step_body and "application/json" in step_body
     schemas = spec["components"]["schemas"]
-    for model, fields in {"StepResponseJSON": ["waypoints", "steer", "throttle", "brake",
+    for model, fields in {"StepResponse": ["waypoints", "steer", "throttle", "brake",
                                                "end_probability", "kept_tokens", "timings"],
-                          "SessionJSON": ["frames_seen", "cached_tokens", "memory_bytes"]}.items():
+                          "Session": ["frames_seen", "cached_tokens", "memory_bytes"]}.items():
         for f in fields:
             assert f in schemas[model]["properties"], (model, f)
     info = client.get("/v1/model").json()

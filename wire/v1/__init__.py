@@ -18,6 +18,7 @@ _ROOT = _HERE.parents[1]
 _PROTO = _ROOT / "protos" / "vldrive" / "v1" / "policy.proto"
 _OUT = _HERE / "policy_pb2.py"
 _GENERATED = ("policy_pb2.py", "policy_pb2.pyi", "policy_pb2_grpc.py")
+_DOCS = "policy_pb2_docs.py"     # the .proto's comments by element name (the OpenAPI document's)
 
 
 def generate(proto: Path = _PROTO, out_dir: Path = _HERE) -> None:
@@ -27,12 +28,16 @@ def generate(proto: Path = _PROTO, out_dir: Path = _HERE) -> None:
     import grpc_tools
     from grpc_tools import protoc
 
+    from google.api import field_behavior_pb2    # googleapis-common-protos ships the .proto
+
     include = str(Path(grpc_tools.__file__).parent / "_proto")
+    googleapis = str(Path(field_behavior_pb2.__file__).parents[2])   # holds google/api/*.proto
     protos_root = proto.parents[2]
     with tempfile.TemporaryDirectory() as tmp:
-        rc = protoc.main(["grpc_tools.protoc", f"-I{protos_root}", f"-I{include}",
+        rc = protoc.main(["grpc_tools.protoc", f"-I{protos_root}", f"-I{include}", f"-I{googleapis}",
                           f"--python_out={tmp}", f"--grpc_python_out={tmp}",
-                          f"--pyi_out={tmp}", str(proto)])
+                          f"--pyi_out={tmp}", f"--descriptor_set_out={tmp}/policy.binpb",
+                          "--include_source_info", str(proto)])
         if rc != 0:
             raise RuntimeError(f"protoc failed ({rc}) on {proto}")
         for name in _GENERATED:
@@ -41,6 +46,39 @@ def generate(proto: Path = _PROTO, out_dir: Path = _HERE) -> None:
             part = Path(tmp) / name
             part.write_text(text)
             shutil.move(str(part), str(Path(out_dir) / name))
+        (Path(out_dir) / _DOCS).write_text(_docs_module(Path(tmp) / "policy.binpb"))
+
+
+def _docs_module(descriptor_set: Path) -> str:
+    """A module holding COMMENTS: full element name (vldrive.v1.StepRequest.frame_index) → the
+    comment next to it in the .proto (generated Python descriptors carry no comments)."""
+    from google.protobuf import descriptor_pb2
+
+    fds = descriptor_pb2.FileDescriptorSet.FromString(descriptor_set.read_bytes())
+    f = fds.file[0]
+    names: dict[tuple, str] = {}
+
+    def walk(msgs, prefix, path):
+        for i, m in enumerate(msgs):
+            name = f"{prefix}.{m.name}"
+            names[(*path, i)] = name
+            for j, fld in enumerate(m.field):
+                names[(*path, i, 2, j)] = f"{name}.{fld.name}"
+            walk(m.nested_type, name, (*path, i, 3))
+    walk(f.message_type, f.package, (4,))
+    for i, svc in enumerate(f.service):
+        names[(6, i)] = f"{f.package}.{svc.name}"
+        for j, rpc in enumerate(svc.method):
+            names[(6, i, 2, j)] = f"{f.package}.{svc.name}.{rpc.name}"
+    comments = {}
+    for loc in f.source_code_info.location:
+        name = names.get(tuple(loc.path))
+        text = " ".join(x.strip() for x in (loc.leading_comments + loc.trailing_comments)
+                        .splitlines() if x.strip())
+        if name and text:
+            comments[name] = text
+    return ('"""Generated from protos/vldrive/v1/policy.proto by wire.v1.generate: its comments."""'
+            f"\nCOMMENTS = {comments!r}\n")
 
 
 if _PROTO.is_file() and (not _OUT.is_file() or _OUT.stat().st_mtime < _PROTO.stat().st_mtime):

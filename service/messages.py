@@ -1,8 +1,9 @@
-"""Protobuf messages ↔ the engine's inputs and outcomes, shared by the gRPC servicer and REST's x-protobuf bodies."""
+"""The one place engine inputs / outcomes ↔ wire messages, for every transport: the gRPC
+servicer, REST's x-protobuf bodies and REST JSON (parsed into the same messages by
+wire/jsonmap.py first)."""
 from __future__ import annotations
 
-import json
-
+from wire import jsonmap
 from wire.v1 import policy_pb2 as pb
 
 from vldrive.sensors import FrameInput, ImageInput
@@ -45,7 +46,17 @@ def session_msg(d: dict) -> "pb.Session":
         idle_s=d["idle_s"], options=pb.SessionOptions(**d["options"]))
 
 
+def close_msg(d: dict) -> "pb.CloseSessionResponse":
+    return pb.CloseSessionResponse(session_id=d["session_id"], closed=d["closed"])
+
+
 def model_info_msg(d: dict) -> "pb.ModelInfo":
-    return pb.ModelInfo(preset=d["preset"], dtype=d["dtype"],
-                        sensor_spec_json=json.dumps(d["sensor_spec"]),
-                        limits_json=json.dumps(d["limits"]), parameters=d["parameters"])
+    """The engine's model_info() dict → ModelInfo. The sensor spec and limits dicts go through
+    the strict JSON mapping, so a key the .proto does not describe fails loudly (a test runs
+    every preset through it) instead of vanishing from the answer."""
+    m = pb.ModelInfo(preset=d["preset"], dtype=d["dtype"], parameters=d["parameters"],
+                     sensor_spec=jsonmap.from_dict(dict(d["sensor_spec"]), pb.SensorSpec),
+                     limits=jsonmap.from_dict(dict(d["limits"]), pb.Limits))
+    if d.get("checkpoint") is not None:
+        m.checkpoint = d["checkpoint"]
+    return m
