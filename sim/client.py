@@ -8,14 +8,19 @@
 
 Every failure is a `VLDriveError` subclass named after its status code (`NotFound`,
 `InvalidArgument`, ...) carrying `code`, `message`, `field`, `http_status` (REST only) and
-`retry_after_s` (429 `Retry-After` / gRPC `retry-after` trailing metadata). A connection that
-cannot be made or breaks is a `TransportError` (a subclass of `Unavailable`); a client-side
-timeout is a `DeadlineExceeded` with `http_status None`.
+`retry_after_s`. A connection that cannot be made or breaks is a `TransportError` (a subclass
+of `Unavailable`); a client-side timeout is a `DeadlineExceeded` with `http_status None`.
 
-gRPC statuses carry no field of their own: `field` is read from the message prefix (the server's
-messages start with the field, "speed: must be >= 0, got -2.0") for the codes whose REST errors
-name a field (INVALID_ARGUMENT, NOT_FOUND, FAILED_PRECONDITION, DEADLINE_EXCEEDED), so both
-transports give the same `field`.
+Both transports carry the server's error whole (wire/status.py): the REST body
+`{"error": {"code", "message", "field", "retry_after_s"}}`, gRPC's rich status details
+(`ErrorInfo` reason = code, `BadRequest` field violation, `RetryInfo`), a Drive stream's
+in-band `StepResponse.error`; so `code`, `field` and `retry_after_s` are the same on both. An
+answer that is not the server's (a proxy's 502, gRPC's own limits) is typed by wire/errors.py's
+reverse tables.
+
+Answers are parsed once: a REST JSON answer goes through protobuf's JSON mapping
+(wire/jsonmap.py) into the same message gRPC returns, and `StepResult` / `SessionInfo` /
+`ModelInfo` are built from that message (`from_pb`; `from_json` parses into it first).
 
 Thread-safety: a sync `Client` may be shared by threads on either transport (a gRPC channel and
 an `httpx.Client` are both thread-safe; `max_connections` bounds httpx's pool, so size it to the
@@ -38,7 +43,6 @@ import base64
 import io
 import json
 import queue
-import re
 import threading
 import time
 import weakref
@@ -49,6 +53,9 @@ import grpc
 import httpx
 import numpy as np
 
+from wire import jsonmap
+from wire import status as wire_status
+from wire.errors import code_for_http
 from wire.v1 import policy_pb2 as pb
 from wire.v1 import policy_pb2_grpc as pb_grpc
 
@@ -142,13 +149,6 @@ class TransportError(Unavailable):
 _BY_CODE: dict[str, type[VLDriveError]] = {c.code: c for c in (
     NotFound, FailedPrecondition, Aborted, InvalidArgument, ResourceExhausted, Unauthenticated,
     DeadlineExceeded, Unavailable, PayloadTooLarge, Internal)}
-_BY_HTTP = {400: "INVALID_ARGUMENT", 401: "UNAUTHENTICATED", 403: "UNAUTHENTICATED",
-            404: "NOT_FOUND", 405: "INVALID_ARGUMENT", 409: "FAILED_PRECONDITION",
-            413: "PAYLOAD_TOO_LARGE", 422: "INVALID_ARGUMENT", 429: "RESOURCE_EXHAUSTED",
-            500: "INTERNAL", 502: "UNAVAILABLE", 503: "UNAVAILABLE", 504: "DEADLINE_EXCEEDED"}
-# codes whose REST errors name a field; over gRPC it is read from the message prefix
-_FIELD_CODES = {"INVALID_ARGUMENT", "NOT_FOUND", "FAILED_PRECONDITION", "DEADLINE_EXCEEDED"}
-_FIELD_RE = re.compile(r"^([A-Za-z_][\w.\-]*): ")
 
 
 def error_for(code: str, message: str, field: str | None = None, http_status: int | None = None,
@@ -157,6 +157,14 @@ def error_for(code: str, message: str, field: str | None = None, http_status: in
     cls = _BY_CODE.get(code, VLDriveError)
     return cls(message, code=code, field=field, http_status=http_status,
                retry_after_s=retry_after_s)
+
+
+def _from_error_msg(err: "pb.Error", http_status: int | None = None,
+                    retry_after_s: float | None = None) -> VLDriveError:
+    """The typed exception of a vldrive.v1.Error (REST body, gRPC details, Drive in-band)."""
+    retry = err.retry_after_s if err.HasField("retry_after_s") else retry_after_s
+    return error_for(err.code, err.message, err.field if err.HasField("field") else None,
+                     http_status, retry)
 
 
 def _retry_after(value) -> float | None:
@@ -172,12 +180,13 @@ def _from_http(resp: httpx.Response) -> VLDriveError:
     status = resp.status_code
     retry = _retry_after(resp.headers.get("retry-after"))
     try:
-        err = resp.json()["error"]
-        code, message, fld = str(err["code"]), str(err["message"]), err.get("field")
-    except Exception:        # not the server's error body (a proxy, an unknown route)
-        code = _BY_HTTP.get(status, "INTERNAL" if status >= 500 else "INVALID_ARGUMENT")
-        message, fld = f"HTTP {status}: {resp.text[:200]}", None
-    return error_for(code, message, fld, status, retry)
+        err = jsonmap.parse(resp.content, pb.ErrorResponse, strict=False).error
+    except Exception:        # noqa: BLE001 (not JSON)
+        err = None
+    if err is None or not err.code:  # not the server's error body (a proxy, an unknown route)
+        return error_for(code_for_http(status).value, f"HTTP {status}: {resp.text[:200]}",
+                         None, status, retry)
+    return _from_error_msg(err, status, retry)
 
 
 def _from_httpx_exc(e: Exception, timeout) -> VLDriveError:
@@ -192,27 +201,26 @@ def _from_grpc(e: grpc.RpcError, timed_out: bool = False) -> VLDriveError:
         return TransportError(f"transport: {e!r}")
     status = code_fn()
     details = (e.details() if hasattr(e, "details") else "") or ""
-    retry = None
     try:
-        for k, v in (e.trailing_metadata() or ()):
-            if k == "retry-after":
-                retry = _retry_after(v)
-    except Exception:
-        pass
+        md = e.trailing_metadata()
+    except Exception:        # noqa: BLE001
+        md = None
     name = status.name if status is not None else "UNKNOWN"
-    if timed_out or name == "DEADLINE_EXCEEDED" and not details.startswith("deadline_ms:"):
+    if timed_out:
         return DeadlineExceeded(f"client: no answer in time ({details or name})")
-    if name == "UNAVAILABLE" and not details.startswith("server:"):
+    err = wire_status.from_grpc(status, details, md)
+    if err is not None:      # the server's own error, whole
+        return _from_error_msg(err)
+    # not the server's: gRPC's own statuses
+    if name == "DEADLINE_EXCEEDED":
+        return DeadlineExceeded(f"client: no answer in time ({details or name})")
+    if name == "UNAVAILABLE":
         return TransportError(f"transport: {details or name}")
     if name == "CANCELLED":
         return TransportError(f"transport: call cancelled ({details})")
     if name == "RESOURCE_EXHAUSTED" and "larger than max" in details:
         return PayloadTooLarge(f"body: {details}")
-    fld = None
-    if name in _FIELD_CODES:
-        m = _FIELD_RE.match(details)
-        fld = m.group(1) if m else None
-    return error_for(name, details, fld, None, retry)
+    return error_for(name, details)
 
 
 # ============================================================================ data
@@ -253,13 +261,8 @@ class StepResult:
 
     @classmethod
     def from_json(cls, d: dict) -> "StepResult":
-        wp = np.array([(w["x"], w["y"]) for w in d["waypoints"]], dtype=np.float64).reshape(-1, 2)
-        t = d.get("timings") or {}
-        return cls(d["session_id"], int(d["frame_index"]), wp, float(d["steer"]),
-                   float(d["throttle"]), bool(d["brake"]), float(d["end_probability"]),
-                   bool(d["end_fired"]), int(d["kept_tokens"]), bool(d["committed"]),
-                   int(d["batch_size"]), float(t.get("queue_ms", 0.0)),
-                   float(t.get("model_ms", 0.0)), float(t.get("total_ms", 0.0)))
+        """From a REST JSON answer (parsed into the message first)."""
+        return cls.from_pb(jsonmap.from_dict(dict(d), pb.StepResponse, strict=False))
 
 
 @dataclass
@@ -287,32 +290,30 @@ class SessionInfo:
 
     @classmethod
     def from_json(cls, d: dict) -> "SessionInfo":
-        o = d.get("options") or {}
-        return cls(d["session_id"], d["vehicle_id"], d["instruction"], list(d["notices"]),
-                   int(d["frames_seen"]), int(d["last_frame_index"]), int(d["cached_frames"]),
-                   int(d["cached_tokens"]), int(d["memory_bytes"]), float(d["age_s"]),
-                   float(d["idle_s"]), int(o.get("frame_window", 0)),
-                   int(o.get("lm_frame_stride", 0)))
+        """From a REST JSON answer (parsed into the message first)."""
+        return cls.from_pb(jsonmap.from_dict(dict(d), pb.Session, strict=False))
 
 
 @dataclass
 class ModelInfo:
     preset: str
     dtype: str
-    sensor_spec: dict
+    sensor_spec: dict              # as vldrive.config.sensor_spec builds it (sim/sensors.py)
     limits: dict
     parameters: int
-    checkpoint: str | None = dc_field(default=None, compare=False)   # REST only
+    checkpoint: str | None = dc_field(default=None, compare=False)   # its name; None: none
 
     @classmethod
     def from_pb(cls, m: "pb.ModelInfo") -> "ModelInfo":
-        return cls(m.preset, m.dtype, json.loads(m.sensor_spec_json or "{}"),
-                   json.loads(m.limits_json or "{}"), int(m.parameters))
+        # the one place the SensorSpec / Limits messages become the dicts the simulator uses:
+        # their JSON mapping, whose keys are the dict's (tests/test_wire.py round-trips it)
+        return cls(m.preset, m.dtype, jsonmap.to_dict(m.sensor_spec), jsonmap.to_dict(m.limits),
+                   int(m.parameters), m.checkpoint if m.HasField("checkpoint") else None)
 
     @classmethod
     def from_json(cls, d: dict) -> "ModelInfo":
-        return cls(d["preset"], d["dtype"], d["sensor_spec"], d["limits"], int(d["parameters"]),
-                   d.get("checkpoint"))
+        """From a REST JSON answer (parsed into the message first)."""
+        return cls.from_pb(jsonmap.from_dict(dict(d), pb.ModelInfo, strict=False))
 
 
 # ============================================================================ encoding
@@ -550,12 +551,14 @@ class _RestCodec:
         return {"accept": PROTO} if self.proto else {"accept": JSON}
 
     @staticmethod
-    def parse(resp: httpx.Response, msg_cls, from_pb, from_json):
+    def parse(resp: httpx.Response, msg_cls, from_pb, from_json=None):
+        """The answer as `msg_cls` (protobuf, or JSON through the JSON mapping) → from_pb.
+        (`from_json` is ignored: there is one parser, from the message.)"""
         if resp.status_code >= 400:
             raise _from_http(resp)
         if resp.headers.get("content-type", "").startswith(PROTO):
             return from_pb(msg_cls.FromString(resp.content))
-        return from_json(resp.json())
+        return from_pb(jsonmap.parse(resp.content, msg_cls, strict=False))
 
 
 def _http_limits(max_connections: int) -> httpx.Limits:
@@ -606,13 +609,13 @@ class Client:
                 response_deserializer=pb.StepResponse.FromString)
 
     # -- plumbing
-    def _send(self, req, msg_cls, from_pb, from_json):
+    def _send(self, req, msg_cls, from_pb, from_json=None):
         method, path, content, headers = req
         try:
             resp = self._http.request(method, path, content=content, headers=headers)
         except httpx.TransportError as e:
             raise _from_httpx_exc(e, self.timeout) from e
-        return _RestCodec.parse(resp, msg_cls, from_pb, from_json)
+        return _RestCodec.parse(resp, msg_cls, from_pb)
 
     def _rpc(self, fn, request):
         try:
@@ -623,8 +626,8 @@ class Client:
     # -- API
     def model_info(self) -> ModelInfo:
         if self._http is not None:
-            return self._send(("GET", "/v1/model", None, {"accept": JSON}), pb.ModelInfo,
-                              ModelInfo.from_pb, ModelInfo.from_json)
+            return self._send(("GET", "/v1/model", None, self._rest._accept()), pb.ModelInfo,
+                              ModelInfo.from_pb)
         return ModelInfo.from_pb(self._rpc(self._stub.GetModel, pb.GetModelRequest()))
 
     def create_session(self, instruction: str = "", vehicle_id: str = "", frame_window: int = 0,
@@ -632,21 +635,19 @@ class Client:
         if self._http is not None:
             return self._send(self._rest.create(instruction, vehicle_id, frame_window,
                                                 lm_frame_stride),
-                              pb.Session, SessionInfo.from_pb, SessionInfo.from_json)
+                              pb.Session, SessionInfo.from_pb)
         return SessionInfo.from_pb(self._rpc(self._stub.CreateSession, _create_msg(
             instruction, vehicle_id, frame_window, lm_frame_stride)))
 
     def get_session(self, session_id: str) -> SessionInfo:
         if self._http is not None:
-            return self._send(self._rest.get(session_id), pb.Session, SessionInfo.from_pb,
-                              SessionInfo.from_json)
+            return self._send(self._rest.get(session_id), pb.Session, SessionInfo.from_pb)
         return SessionInfo.from_pb(self._rpc(self._stub.GetSession,
                                              pb.SessionRef(session_id=session_id)))
 
     def close_session(self, session_id: str) -> None:
         if self._http is not None:
-            self._send(self._rest.delete(session_id), pb.CloseSessionResponse, lambda m: None,
-                       lambda d: None)
+            self._send(self._rest.delete(session_id), pb.CloseSessionResponse, lambda m: None)
         else:
             self._rpc(self._stub.CloseSession, pb.SessionRef(session_id=session_id))
 
@@ -659,7 +660,7 @@ class Client:
     def _text_op(self, session_id, kind, text) -> SessionInfo:
         if self._http is not None:
             return self._send(self._rest.text(session_id, kind, text), pb.Session,
-                              SessionInfo.from_pb, SessionInfo.from_json)
+                              SessionInfo.from_pb)
         if kind == "instruction":
             return SessionInfo.from_pb(self._rpc(self._stub.SetInstruction, _session_body(
                 pb.SetInstructionRequest, session_id, kind, text)))
@@ -671,7 +672,7 @@ class Client:
         if self._http is not None:
             return self._send(self._rest.step(session_id, frame_index, frame, instruction, notice,
                                               deadline_ms),
-                              pb.StepResponse, StepResult.from_pb, StepResult.from_json)
+                              pb.StepResponse, StepResult.from_pb)
         return self.step_msg(step_request(session_id, frame_index, frame, instruction, notice,
                                           deadline_ms, self.image_format))
 
@@ -680,7 +681,7 @@ class Client:
         `x-protobuf`, with `session_id` patched in)."""
         if self._http is not None:
             return self._send(self._rest.step_raw(session_id, body, content_type),
-                              pb.StepResponse, StepResult.from_pb, StepResult.from_json)
+                              pb.StepResponse, StepResult.from_pb)
         if not content_type.startswith(PROTO):
             raise ValueError(f"step_raw over gRPC takes {PROTO} bodies, got {content_type!r}")
         return self.step_msg(patch_step_proto(body, session_id))
@@ -849,8 +850,7 @@ class DriveStream:
                 if self._timeout is not None:
                     _WATCHDOG.disarm(self)
         if resp.HasField("error"):
-            err = resp.error
-            raise error_for(err.code, err.message, err.field or None)
+            raise _from_error_msg(resp.error)
         return StepResult.from_pb(resp)
 
     def _expire(self) -> None:
@@ -921,13 +921,13 @@ class AsyncClient:
                 response_deserializer=pb.StepResponse.FromString)
         return self._stub
 
-    async def _send(self, req, msg_cls, from_pb, from_json):
+    async def _send(self, req, msg_cls, from_pb, from_json=None):
         method, path, content, headers = req
         try:
             resp = await self._http.request(method, path, content=content, headers=headers)
         except httpx.TransportError as e:
             raise _from_httpx_exc(e, self.timeout) from e
-        return _RestCodec.parse(resp, msg_cls, from_pb, from_json)
+        return _RestCodec.parse(resp, msg_cls, from_pb)
 
     async def _rpc(self, name: str, request):
         stub = self._grpc()
@@ -939,8 +939,8 @@ class AsyncClient:
 
     async def model_info(self) -> ModelInfo:
         if self._http is not None:
-            return await self._send(("GET", "/v1/model", None, {"accept": JSON}), pb.ModelInfo,
-                                    ModelInfo.from_pb, ModelInfo.from_json)
+            return await self._send(("GET", "/v1/model", None, self._rest._accept()), pb.ModelInfo,
+                                    ModelInfo.from_pb)
         return ModelInfo.from_pb(await self._rpc("GetModel", pb.GetModelRequest()))
 
     async def create_session(self, instruction: str = "", vehicle_id: str = "",
@@ -948,21 +948,20 @@ class AsyncClient:
         if self._http is not None:
             return await self._send(self._rest.create(instruction, vehicle_id, frame_window,
                                                       lm_frame_stride),
-                                    pb.Session, SessionInfo.from_pb, SessionInfo.from_json)
+                                    pb.Session, SessionInfo.from_pb)
         return SessionInfo.from_pb(await self._rpc("CreateSession", _create_msg(
             instruction, vehicle_id, frame_window, lm_frame_stride)))
 
     async def get_session(self, session_id: str) -> SessionInfo:
         if self._http is not None:
-            return await self._send(self._rest.get(session_id), pb.Session, SessionInfo.from_pb,
-                                    SessionInfo.from_json)
+            return await self._send(self._rest.get(session_id), pb.Session, SessionInfo.from_pb)
         return SessionInfo.from_pb(await self._rpc("GetSession",
                                                    pb.SessionRef(session_id=session_id)))
 
     async def close_session(self, session_id: str) -> None:
         if self._http is not None:
             await self._send(self._rest.delete(session_id), pb.CloseSessionResponse,
-                             lambda m: None, lambda d: None)
+                             lambda m: None)
         else:
             await self._rpc("CloseSession", pb.SessionRef(session_id=session_id))
 
@@ -975,7 +974,7 @@ class AsyncClient:
     async def _text_op(self, session_id, kind, text) -> SessionInfo:
         if self._http is not None:
             return await self._send(self._rest.text(session_id, kind, text), pb.Session,
-                                    SessionInfo.from_pb, SessionInfo.from_json)
+                                    SessionInfo.from_pb)
         if kind == "instruction":
             return SessionInfo.from_pb(await self._rpc("SetInstruction", _session_body(
                 pb.SetInstructionRequest, session_id, kind, text)))
@@ -988,7 +987,7 @@ class AsyncClient:
         if self._http is not None:
             return await self._send(self._rest.step(session_id, frame_index, frame, instruction,
                                                     notice, deadline_ms),
-                                    pb.StepResponse, StepResult.from_pb, StepResult.from_json)
+                                    pb.StepResponse, StepResult.from_pb)
         return await self.step_msg(step_request(session_id, frame_index, frame, instruction,
                                                 notice, deadline_ms, self.image_format))
 
@@ -996,7 +995,7 @@ class AsyncClient:
                        content_type: str = PROTO) -> StepResult:
         if self._http is not None:
             return await self._send(self._rest.step_raw(session_id, body, content_type),
-                                    pb.StepResponse, StepResult.from_pb, StepResult.from_json)
+                                    pb.StepResponse, StepResult.from_pb)
         if not content_type.startswith(PROTO):
             raise ValueError(f"step_raw over gRPC takes {PROTO} bodies, got {content_type!r}")
         return await self.step_msg(patch_step_proto(body, session_id))
@@ -1113,8 +1112,7 @@ class AsyncDriveStream:
                 self._failed = await self._status_error()
                 raise self._failed
         if resp.HasField("error"):
-            err = resp.error
-            raise error_for(err.code, err.message, err.field or None)
+            raise _from_error_msg(resp.error)
         return StepResult.from_pb(resp)
 
     async def _finish(self) -> None:
