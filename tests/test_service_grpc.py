@@ -193,3 +193,42 @@ def test_eight_concurrent_sessions_equal_sequential(stack):
             assert a[0] == b[0] and a[7] == b[7] and a[4] == b[4]
             assert max(abs(x - y) for p, q in zip(a[1], b[1]) for x, y in zip(p, q)) <= 1e-5
             assert abs(a[2] - b[2]) <= 1e-4 and abs(a[5] - b[5]) <= 1e-5
+
+
+def test_errors_carry_code_field_and_retry_as_rich_details():
+    """google.rpc.Status details (grpcio-status): ErrorInfo (our code), BadRequest (the field),
+    RetryInfo; the same fields a REST error body and a Drive in-band error carry."""
+    from google.rpc import error_details_pb2
+    from grpc_status import rpc_status
+
+    eng = make_engine(max_sessions=1)
+    server, port, _ = build_server(eng, "127.0.0.1:0")
+    server.start()
+    try:
+        with grpc.insecure_channel(f"127.0.0.1:{port}") as ch:
+            stub = pb_grpc.PolicyStub(ch)
+            sid = stub.CreateSession(pb.CreateSessionRequest()).session_id
+            with pytest.raises(grpc.RpcError) as e:
+                stub.Step(proto_step(0, session_id=sid, speed=-2.0))
+            st = rpc_status.from_call(e.value)
+            info, bad = error_details_pb2.ErrorInfo(), error_details_pb2.BadRequest()
+            assert st.details[0].Unpack(info) and st.details[1].Unpack(bad)
+            assert (info.reason, info.domain) == ("INVALID_ARGUMENT", "vldrive.v1")
+            assert bad.field_violations[0].field == "speed"
+            assert bad.field_violations[0].description == "speed: must be >= 0, got -2.0"
+            with pytest.raises(grpc.RpcError) as e:
+                stub.CreateSession(pb.CreateSessionRequest())
+            assert e.value.code() == grpc.StatusCode.RESOURCE_EXHAUSTED
+            st = rpc_status.from_call(e.value)
+            retry = error_details_pb2.RetryInfo()
+            assert any(d.Unpack(retry) for d in st.details if d.Is(retry.DESCRIPTOR))
+            assert retry.retry_delay.seconds == 1
+            assert dict(e.value.trailing_metadata())["retry-after"] == "1"
+            out = list(stub.Drive(iter([proto_step(0, session_id=sid, speed=-2.0)])))
+            err = out[0].error
+            assert (err.code, err.field, err.message) == (
+                "INVALID_ARGUMENT", "speed", "speed: must be >= 0, got -2.0")
+            assert not err.HasField("retry_after_s")
+    finally:
+        server.stop(0)
+        eng.stop()
