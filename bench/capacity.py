@@ -242,8 +242,10 @@ def model_spec(target: str) -> dict:
                            request_serializer=pb.GetModelRequest.SerializeToString,
                            response_deserializer=pb.ModelInfo.FromString)(pb.GetModelRequest(),
                                                                           timeout=30)
+    from sim.client import ModelInfo
+    info = ModelInfo.from_pb(m)
     return {"preset": m.preset, "dtype": m.dtype, "parameters": m.parameters,
-            "sensor_spec": json.loads(m.sensor_spec_json), "limits": json.loads(m.limits_json)}
+            "sensor_spec": info.sensor_spec, "limits": info.limits}
 
 
 def ramp_server(cfg: ServerConfig, logdir: Path, duration: float, warmup: float, points: int,

@@ -169,9 +169,9 @@ def model_only(out_path: str, dtypes: list[str], spec_json: str) -> None:
     """Runs in a child process: in-process ceiling, decode and parse costs."""
     import torch
 
-    from service import pbconvert
+    from service import messages
     from vldrive.sensors import SensorCodec
-    from service.schemas import StepJSON
+    from wire import jsonmap
     from vldrive.checkpoint import parse_dtype
     from vldrive.config import VLDriveConfig
     from vldrive.model import VLDrive
@@ -210,12 +210,12 @@ def model_only(out_path: str, dtypes: list[str], spec_json: str) -> None:
     res["payload_bytes"]["body_json"] = int(np.mean([len(b) for b in jbytes]))
 
     def parse_json(b):
-        return StepJSON.model_validate(json.loads(b)).to_input()
+        return messages.step_input(jsonmap.parse(b, pb.StepRequest))
 
     def parse_proto(b):
         m = pb.StepRequest()
         m.ParseFromString(b)
-        return pbconvert.step_input(m)
+        return messages.step_input(m)
 
     for name, fn, bodies in (("parse_json_ms", parse_json, jbytes),
                              ("parse_proto_ms", parse_proto, pbytes)):
@@ -794,9 +794,9 @@ def main() -> int:
            "## Decode and parse (one thread, in-process)", "",
            f"- `SensorCodec.decode` of one JPEG frame (4 views + 20k points): "
            f"p50 {mo['decode_ms']['p50']:.2f} ms, p90 {mo['decode_ms']['p90']:.2f} ms",
-           f"- JSON body → `StepInput` (json.loads + pydantic + base64): "
+           f"- JSON body → `StepInput` (json.loads + checks + json_format + base64): "
            f"p50 {mo['parse_json_ms']['p50']:.2f} ms",
-           f"- protobuf body → `StepInput` (ParseFromString + pbconvert.step_input): "
+           f"- protobuf body → `StepInput` (ParseFromString + messages.step_input): "
            f"p50 {mo['parse_proto_ms']['p50']:.2f} ms", ""]
     md += ["## What limits it (computed from this run)", "", *limits(cells, mo), ""]
     errs = [(c["config"], c["transport"], c["sessions"], c["errors"], c["error_samples"])

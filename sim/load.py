@@ -434,9 +434,10 @@ class GrpcWire:
 
     async def model_info(self) -> dict:
         m = await self._call(self._model, pb.GetModelRequest(), timeout=30)
+        from .client import ModelInfo          # the one place the message becomes dicts
+        info = ModelInfo.from_pb(m)
         return {"preset": m.preset, "dtype": m.dtype, "parameters": m.parameters,
-                "sensor_spec": json.loads(m.sensor_spec_json or "{}"),
-                "limits": json.loads(m.limits_json or "{}")}
+                "sensor_spec": info.sensor_spec, "limits": info.limits}
 
     async def create_session(self, lane: int, instruction: str, vehicle_id: str) -> str:
         s = await self._call(self._create, pb.CreateSessionRequest(

@@ -18,6 +18,7 @@ import pytest
 
 from sim.load import LoadConfig, LoadStep, parse_ramp, parse_url, run_load
 from sim.report import LoadReport, StepSamples, find_knee, is_saturated, summarise
+from wire import jsonmap
 from wire.v1 import policy_pb2 as pb
 from wire.v1 import policy_pb2_grpc as pb_grpc
 
@@ -76,8 +77,10 @@ class SlowPolicy(pb_grpc.PolicyServicer):
         self.steps = 0
 
     def GetModel(self, request, context):
-        return pb.ModelInfo(preset="fake", dtype="fp32", sensor_spec_json=json.dumps(TINY_SPEC),
-                            limits_json=json.dumps({"max_sessions": 1000}))
+        return pb.ModelInfo(preset="fake", dtype="fp32",
+                            sensor_spec=jsonmap.from_dict(json.loads(json.dumps(TINY_SPEC)),
+                                                          pb.SensorSpec),
+                            limits=pb.Limits(max_sessions=1000))
 
     def CreateSession(self, request, context):
         return pb.Session(session_id=uuid.uuid4().hex, last_frame_index=-1)
