@@ -512,7 +512,7 @@ def test_metrics_openapi_model(client):
     assert PROTO in step_body and "application/json" in step_body
     schemas = spec["components"]["schemas"]
     for model, fields in {"StepResponse": ["waypoints", "steer", "throttle", "brake",
-                                               "end_probability", "kept_tokens", "timings"],
+                                           "end_probability", "kept_tokens", "timings"],
                           "Session": ["frames_seen", "cached_tokens", "memory_bytes"]}.items():
         for f in fields:
             assert f in schemas[model]["properties"], (model, f)

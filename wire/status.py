@@ -18,7 +18,7 @@ from google.protobuf import any_pb2, duration_pb2
 from google.rpc import error_details_pb2, status_pb2
 from grpc_status import rpc_status
 
-from .errors import GRPC_STATUS, Code, ServiceError, code_for_http
+from .errors import GRPC_STATUS, ServiceError
 from .v1 import policy_pb2 as pb
 
 DOMAIN = "vldrive.v1"
@@ -115,10 +115,5 @@ def from_grpc(status: grpc.StatusCode | None, details: str,
     return out
 
 
-def code_of(status: grpc.StatusCode | None) -> str:
-    """Our code for a bare gRPC status (no details): the status's name."""
-    return status.name if status is not None else "UNKNOWN"
-
-
-__all__ = ["DOMAIN", "DETAILS_KEY", "Code", "ServiceError", "code_for_http", "error_msg",
-           "error_response", "to_grpc_status", "from_grpc", "retry_after_header", "code_of"]
+__all__ = ["DOMAIN", "DETAILS_KEY", "error_msg", "error_response", "to_grpc_status",
+           "from_grpc", "retry_after_header"]
