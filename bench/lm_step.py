@@ -37,7 +37,7 @@ from vldrive.checkpoint import load_checkpoint                      # noqa: E402
 from vldrive.config import VLDriveConfig                            # noqa: E402
 from vldrive.kv_cache import StepKV                                 # noqa: E402
 from vldrive.lm import LiteLM, apply_rope, rope_cos_sin             # noqa: E402
-from vldrive.state import SessionState                              # noqa: E402
+from vldrive.session import DriveSession                            # noqa: E402
 
 TEXT = 16
 
@@ -84,7 +84,7 @@ def old_step_visual(self, x, lengths, start_pos, text_kv, vis_kv):
     return self.norm(x), new_k, new_v
 
 
-def old_caches(st: SessionState, n_layers: int):
+def old_caches(st: DriveSession, n_layers: int):
     """The old per-session layout: text [k | 0], [v | 0]; visual [0 | R(k)], [v | 0]."""
     tk, tv = st.text.past()
     live = st.vis.buf.new_empty(st.vis.buf.shape[:3] + (st.vis.n_tokens, st.vis.buf.shape[-1]))
@@ -118,7 +118,7 @@ def make_sessions(cfg: VLDriveConfig, lm: LiteLM, B: int, g: torch.Generator):
     keep = cfg.pruning.keep_ratio * e.n_tokens
     states = []
     for _ in range(B):
-        st = SessionState(c.n_layers, cfg.mefa.memory_frames, cfg.frame_window, 1,
+        st = DriveSession(c.n_layers, cfg.mefa.memory_frames, cfg.frame_window, 1,
                           c.max_text_tokens, e.n_tokens)
         ids = torch.randint(0, c.vocab_size, (TEXT,), generator=g)
         k, v = lm.prefill_text(ids, [], [])

@@ -326,7 +326,7 @@ def bench_dtype(model: VLDrive, preset: str, dname: str, repeats: int, rerun_rep
     probe.wrap(model.heads, "forward", "heads")
 
     # ---- fill the window: W-1 frames in the cache
-    st = model.new_state(frame_window=WINDOW, lm_frame_stride=1)
+    st = model.new_session(frame_window=WINDOW, lm_frame_stride=1)
     model.set_instruction(st, ids)
     seq: list[int] = []
 

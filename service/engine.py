@@ -9,7 +9,9 @@ start, runs encoder → CCDP → MEFA → LM step → heads batched with ragged 
 vehicle's PID controller, and resolves the callers' futures.
 
 A session has at most one operation in flight (SessionStore.acquire); a rejected request never
-reaches the worker, so it leaves the session exactly as it was. A client that goes away
+reaches the worker, so it leaves the session exactly as it was. The engine never changes a
+session's model state itself: a frame's instruction / notice and the controller go to
+`VLDrive.step` with the frame, which commits each session only if its step succeeded. A client that goes away
 mid-step changes nothing: the step completes or is dropped as a whole, and the next frame must
 carry a larger frame index either way.
 """
@@ -26,9 +28,9 @@ from dataclasses import dataclass, field
 
 import torch
 
-from vldrive.control import Controller
 from vldrive.errors import FieldError
 from vldrive.model import VLDrive
+from vldrive.session import EMPTY_TEXT, Text
 from vldrive.sensors import FrameInput, SensorCodec
 from vldrive.synthetic import synthetic_sensors
 from vldrive.tokenizer import InstructionTokenizer
@@ -93,8 +95,8 @@ class _StepJob:
     frame: dict
     speed: float
     frame_index: int
-    instruction: tuple[str, list[int]] | None
-    notice: tuple[str, list[int]] | None
+    instruction: Text | None
+    notice: Text | None
     received: float
     deadline: float
     future: Future = field(default_factory=Future)
@@ -105,8 +107,7 @@ class _StepJob:
 class _TextJob:
     session: Session
     kind: str                    # "instruction" | "notice"
-    text: str
-    ids: list[int]
+    text: Text
     future: Future = field(default_factory=Future)
 
 
@@ -130,7 +131,6 @@ class Engine:
         self._stopped = threading.Event()
         self.worker_batches = [0] * settings.resolved_workers()     # batches each worker has run
         self._warm = threading.Barrier(settings.resolved_workers())
-        self.max_text_tokens = model.cfg.lm.max_text_tokens
 
     # ------------------------------------------------------------------ lifecycle
     def start(self) -> "Engine":
@@ -176,16 +176,12 @@ class Engine:
         return not self.store.accepting
 
     # ------------------------------------------------------------------ validation helpers
-    def _text(self, raw, field: str, base: int = 0) -> tuple[str, list[int]]:
+    def _text(self, raw, field: str, base: int = 0) -> Text:
+        """The text's one validation (vldrive.session.check_text), as INVALID_ARGUMENT."""
         try:
-            ids = self.tokenizer.validate_text(raw, field, self.max_text_tokens)
-        except ValueError as e:
-            raise ServiceError(Code.INVALID_ARGUMENT, str(e), field=field) from None
-        if base + len(ids) > self.max_text_tokens:
-            raise invalid(field, f"{base + len(ids)} text tokens in this session would exceed "
-                                 f"the limit of {self.max_text_tokens}")
-        text = raw.decode("utf-8") if isinstance(raw, (bytes, bytearray)) else raw
-        return text, ids
+            return self.model.check_text(raw, field, self.tokenizer, base)
+        except FieldError as e:
+            raise ServiceError(Code.INVALID_ARGUMENT, e.message, field=e.field) from None
 
     def _options(self, frame_window: int | None, stride: int | None) -> tuple[int, int]:
         cfg, st = self.model.cfg, self.settings
@@ -233,18 +229,16 @@ class Engine:
                        lm_frame_stride: int | None = None) -> dict:
         if self.draining:
             raise ServiceError(Code.UNAVAILABLE, "server: draining, not accepting new sessions")
-        if instruction in (None, b"", ""):
-            text, ids = "", []
-        else:
-            text, ids = self._text(instruction, "instruction")
+        text = (EMPTY_TEXT if instruction in (None, b"", "")
+                else self._text(instruction, "instruction"))
         if len(vehicle_id) > 128:
             raise invalid("vehicle_id", f"at most 128 characters, got {len(vehicle_id)}")
         w, s = self._options(frame_window, lm_frame_stride)
 
         def make(sid: str, now: float) -> Session:
-            return Session(sid, owner, vehicle_id, self.model.new_state(w, s), Controller(),
-                           w, s, seed=int.from_bytes(sid.encode()[:8], "little"),
-                           created=now, last_used=now, busy=True)
+            core = self.model.new_session(w, s, vehicle_id=vehicle_id,
+                                          seed=int.from_bytes(sid.encode()[:8], "little"))
+            return Session(sid, owner, core, created=now, last_used=now, busy=True)
 
         try:
             sess = self.store.add(make)
@@ -254,7 +248,7 @@ class Engine:
             raise
         self.metrics.live_sessions.set(len(self.store))
         try:
-            self._submit(_TextJob(sess, "instruction", text, ids)).result()
+            self._submit(_TextJob(sess, "instruction", text)).result()
         except BaseException:
             self.store.release(sess)
             self.store.close(sess.id, owner)
@@ -262,7 +256,7 @@ class Engine:
             raise
         self.store.release(sess)
         log.info("session created id=%s vehicle=%r window=%d stride=%d instruction=%r",
-                 log_id(sess.id), vehicle_id, w, s, text)
+                 log_id(sess.id), vehicle_id, w, s, text.text)
         return sess.summary(self.clock())
 
     def get_session(self, session_id: str, owner: str | None) -> dict:
@@ -271,18 +265,18 @@ class Engine:
     def close_session(self, session_id: str, owner: str | None) -> dict:
         s = self.store.close(session_id, owner)
         self.metrics.live_sessions.set(len(self.store))
-        log.info("session closed id=%s frames=%d", log_id(s.id), s.state.frames_seen)
+        log.info("session closed id=%s frames=%d", log_id(s.id), s.core.frames_seen)
         return {"session_id": s.id, "closed": True}
 
     def _text_op(self, session_id: str, owner: str | None, kind: str, raw) -> dict:
         sess = self.store.acquire(session_id, owner)
         try:
-            base = sess.state.text.length if kind == "notice" else 0
-            text, ids = self._text(raw, kind, base)
-            self._submit(_TextJob(sess, kind, text, ids)).result()
+            base = sess.core.text_length if kind == "notice" else 0
+            text = self._text(raw, kind, base)
+            self._submit(_TextJob(sess, kind, text)).result()
         finally:
             self.store.release(sess)
-        log.info("session %s id=%s text=%r", kind, log_id(sess.id), text)
+        log.info("session %s id=%s text=%r", kind, log_id(sess.id), text.text)
         return sess.summary(self.clock())
 
     def set_instruction(self, session_id: str, owner: str | None, instruction) -> dict:
@@ -297,15 +291,17 @@ class Engine:
         received = self.clock()
         sess = self.store.acquire(session_id, owner)
         try:
-            if inp.frame_index <= sess.last_frame_index:
+            core = sess.core
+            if inp.frame_index <= core.last_frame_index:
                 raise ServiceError(Code.FAILED_PRECONDITION,
                                    f"frame_index: {inp.frame_index} is not greater than the last "
-                                   f"frame index {sess.last_frame_index}", field="frame_index")
+                                   f"frame index {core.last_frame_index}", field="frame_index")
             instr = (None if inp.instruction is None
                      else self._text(inp.instruction, "instruction"))
-            base = len(instr[1]) if instr else sess.state.text.length
+            # the frame's notice follows its instruction, else the session's text
+            base = len(instr.ids) if instr else core.text_length
             notice = None if inp.notice is None else self._text(inp.notice, "notice", base)
-            seed = (sess.seed * 1_000_003 + inp.frame_index) & 0xFFFFFFFF
+            seed = (core.seed * 1_000_003 + inp.frame_index) & 0xFFFFFFFF
             try:
                 frame = self.codec.decode(inp.frame, seed=seed)
             except FieldError as e:
@@ -386,21 +382,18 @@ class Engine:
         with torch.inference_mode():
             x = synthetic_sensors(self.model.cfg.encoder, 1, speed=1.0, points=1000)
             for _ in range(2):
-                st = self.model.new_state()
+                st = self.model.new_session()
                 self.model.set_instruction(st, self.tokenizer.encode("Follow the road."))
                 self.model.step([st], self.model.encode(x))
 
     def _run_text(self, job: _TextJob) -> None:
         try:
             with torch.inference_mode():
-                sess = job.session
+                core = job.session.core
                 if job.kind == "instruction":
-                    self.model.set_instruction(sess.state, job.ids)
-                    sess.instruction = job.text
-                    sess.notices = []
+                    self.model.set_instruction(core, job.text)
                 else:
-                    self.model.add_notice(sess.state, job.ids)
-                    sess.notices.append(job.text)
+                    self.model.add_notice(core, job.text)
             job.future.set_result(None)
         except Exception as e:       # a bug, not bad input: inputs were validated
             log.exception("text job failed")
@@ -421,57 +414,34 @@ class Engine:
                 live.append(j)
         if not live:
             return
-        # a frame's instruction / notice changes its session's text before the step runs:
-        # keep the state it had, so a step that fails leaves the session exactly as it was
-        snapshots: dict[int, object] = {}
         try:
             with torch.inference_mode():
                 feats = self.model.encode(self.codec.collate([j.frame for j in live]))
-                for j in live:
-                    if j.instruction is not None or j.notice is not None:
-                        snapshots[id(j)] = j.session.state.clone()
-                    if j.instruction is not None:
-                        self.model.set_instruction(j.session.state, j.instruction[1])
-                    if j.notice is not None:
-                        self.model.add_notice(j.session.state, j.notice[1])
-                results = self.model.step([j.session.state for j in live], feats)
-            outcomes = []
-            for j, r in zip(live, results):
-                if not r.ok:
-                    outcomes.append((j, r, None, None))
-                    continue
-                ctrl = j.session.controller.copy()     # commit the PID windows only on success
-                c = ctrl.step(r.waypoints.numpy(), j.speed)
-                outcomes.append((j, r, c, ctrl))
+                # each frame's text and the controller go into the step: a session commits
+                # all of it, or (its step failed) nothing
+                results = self.model.step([j.session.core for j in live], feats,
+                                          instructions=[j.instruction for j in live],
+                                          notices=[j.notice for j in live],
+                                          speeds=[j.speed for j in live],
+                                          frame_indices=[j.frame_index for j in live])
         except Exception as e:
             log.exception("batch failed")
             for j in live:
-                if id(j) in snapshots:
-                    j.session.state = snapshots[id(j)]
                 j.future.set_exception(ServiceError(Code.INTERNAL, f"internal error: {e}"))
             return
         done = self.clock()
         model_ms = (done - start) * 1000
         self.metrics.batch_size.observe(len(live))
         self.metrics.model_ms.observe(model_ms)
-        for j, r, c, ctrl in outcomes:
+        for j, r in zip(live, results):
             s = j.session
             if not r.ok:              # nothing of this frame was committed; batch-mates were
-                if id(j) in snapshots:
-                    s.state = snapshots[id(j)]
                 self.metrics.rejections.labels("non_finite").inc()
                 j.future.set_exception(ServiceError(
                     Code.INTERNAL, "waypoints: the model's output for this frame is not finite; "
                                    "the session is unchanged", field="waypoints"))
                 continue
-            s.controller = ctrl
-            if j.instruction is not None:
-                s.instruction, s.notices = j.instruction[0], []
-            if j.notice is not None:
-                s.notices.append(j.notice[0])
-            if r.end_fired:
-                s.notices = []
-            s.last_frame_index = j.frame_index
+            c = r.control
             queue_ms = (start - j.enqueued) * 1000
             total_ms = (done - j.received) * 1000
             self.metrics.queue_ms.observe(queue_ms)

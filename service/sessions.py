@@ -1,7 +1,9 @@
 """Session store: create / get / close, TTL expiry, a live-session limit, one op in flight.
 
-A session owns the vehicle's model state (memory bank, KV caches), its PID controller and the
-texts it was given. Only the engine's worker mutates `state` and `controller`; transports read
+A store entry is the service's bookkeeping only — id, owner, timestamps, the in-flight and
+closed flags — and a reference to the vehicle's `vldrive.session.DriveSession`, which holds
+everything the model needs (caches, memory bank, controller, texts, window / stride, frame
+counters) and which only the model changes (inside the engine's worker). Transports read
 summaries. `busy` enforces one step (or text change) in flight per session: a second one is
 rejected with ABORTED rather than interleaved.
 """
@@ -12,10 +14,9 @@ import hmac
 import secrets
 import threading
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
-from vldrive.control import Controller
-from vldrive.state import SessionState
+from vldrive.session import DriveSession
 
 from wire.errors import Code, ServiceError
 
@@ -41,37 +42,29 @@ def owner_of(api_key: str | None) -> str | None:
 @dataclass
 class Session:
     id: str
-    owner: str | None
-    vehicle_id: str
-    state: SessionState
-    controller: Controller
-    frame_window: int
-    lm_frame_stride: int
-    seed: int                                # LiDAR subsampling seed (with the frame index)
-    instruction: str = ""
-    notices: list[str] = field(default_factory=list)
+    owner: str | None                        # digest of the API key that created it
+    core: DriveSession                       # the vehicle's model-side session
     created: float = 0.0
     last_used: float = 0.0
-    last_frame_index: int = -1
-    busy: bool = False
+    busy: bool = False                       # an operation is in flight
     closed: bool = False
 
     def summary(self, now: float) -> dict:
-        st = self.state
+        c = self.core
         return {
             "session_id": self.id,
-            "vehicle_id": self.vehicle_id,
-            "instruction": self.instruction,
-            "notices": list(self.notices),
-            "frames_seen": st.frames_seen,
-            "last_frame_index": self.last_frame_index,
-            "cached_frames": st.vis.n_frames,
-            "cached_tokens": st.text.length + st.vis.n_tokens,
-            "memory_bytes": st.nbytes(),
+            "vehicle_id": c.vehicle_id,
+            "instruction": c.instruction,
+            "notices": list(c.notices),
+            "frames_seen": c.frames_seen,
+            "last_frame_index": c.last_frame_index,
+            "cached_frames": c.vis.n_frames,
+            "cached_tokens": c.text.length + c.vis.n_tokens,
+            "memory_bytes": c.nbytes(),
             "age_s": round(now - self.created, 3),
             "idle_s": round(now - self.last_used, 3),
-            "options": {"frame_window": self.frame_window,
-                        "lm_frame_stride": self.lm_frame_stride},
+            "options": {"frame_window": c.frame_window,
+                        "lm_frame_stride": c.lm_frame_stride},
         }
 
 

@@ -5,8 +5,9 @@ Two entry points over the same weights:
 * `forward_clip` — training / reference: a batch of clips of consecutive frames, the LM run
   over the whole token sequence with the explicit DDIA (and frame-window) mask.
 * `step` — serving: one new frame for each of several sessions, batched with ragged kept counts,
-  against each session's `SessionState` (memory bank, text and visual KV caches). Equal to
-  `forward_clip` over the same sequence (tests/test_incremental.py).
+  against each session's `DriveSession` (memory bank, text and visual KV caches, controller,
+  texts), a pending instruction / notice applied inside the step. Equal to `forward_clip`
+  over the same sequence (tests/test_incremental.py).
 
 Frame stride: the memory bank takes every frame; the LM computes every frame against its cache
 (so the newest frame is always predicted) but commits it to the cache only on stride frames.
@@ -23,12 +24,16 @@ from .encoder import LMDriveEncoder
 from .heads import Heads
 from .lm import LiteLM, TokenLayout
 from .mefa import MEFA, clip_memory_average, memory_average
+from .control import ControlOutput, Controller
+from .kv_cache import StepKV, TextKV
 from .pruning import TokenReconstructor, TokenScorer, keep_mask, pack_kept
-from .state import SessionState
+from .session import DriveSession, Text, TextUpdate, check_text
 
 
 @dataclass
-class StepResult:
+class FrameOutput:
+    """One session's result of `VLDrive.step` (the SDK's `sim.client.StepResult` is the
+    client's view of a step, a different thing)."""
     waypoints: torch.Tensor      # (K, 2) model frame (x right, forward = −y), metres
     end_logits: torch.Tensor     # (2,)
     end_prob: float
@@ -37,6 +42,7 @@ class StepResult:
     committed: bool              # this frame entered the LM cache
     evicted_frames: int
     ok: bool = True              # False: a non-finite feature or output; nothing committed
+    control: ControlOutput | None = None   # the controller's output, when a speed was given
 
 
 @dataclass
@@ -100,8 +106,9 @@ class VLDrive(nn.Module):
         return fv, idx, valid, counts, mask, log_probs
 
     # ------------------------------------------------------------------ session API
-    def new_state(self, frame_window: int | None = None,
-                  lm_frame_stride: int | None = None) -> SessionState:
+    def new_session(self, frame_window: int | None = None, lm_frame_stride: int | None = None,
+                    *, vehicle_id: str = "", seed: int = 0,
+                    controller: Controller | None = None) -> DriveSession:
         w = self.cfg.frame_window if frame_window is None else frame_window
         s = self.cfg.lm_frame_stride if lm_frame_stride is None else lm_frame_stride
         if w < 1:
@@ -109,37 +116,56 @@ class VLDrive(nn.Module):
         if s < 1:
             raise ValueError(f"lm_frame_stride: must be >= 1, got {s}")
         # the caches are sized for the worst case (every token of every frame kept)
-        return SessionState(self.cfg.lm.n_layers, self.cfg.mefa.memory_frames, w, s,
+        return DriveSession(self.cfg.lm.n_layers, self.cfg.mefa.memory_frames, w, s,
                             text_capacity=self.cfg.lm.max_text_tokens,
-                            tokens_per_frame=self.cfg.encoder.n_tokens)
+                            tokens_per_frame=self.cfg.encoder.n_tokens, vehicle_id=vehicle_id,
+                            seed=seed, controller=controller or Controller())
 
-    def _check_text(self, state: SessionState, ids: list[int], field: str, base: int) -> None:
-        limit = self.cfg.lm.max_text_tokens
-        if base + len(ids) > limit:
-            raise ValueError(f"{field}: {base + len(ids)} text tokens exceed the limit of {limit}")
-        bad = [i for i in ids if not 0 <= i < self.cfg.lm.vocab_size]
-        if bad:
-            raise ValueError(f"{field}: token id {bad[0]} outside the vocabulary "
-                             f"[0, {self.cfg.lm.vocab_size})")
+    new_state = new_session          # the older name, kept for the tools that use it
+
+    def check_text(self, raw, field: str, tokenizer=None, base: int = 0) -> Text:
+        """`vldrive.session.check_text` with this model's limits (max_text_tokens, vocab)."""
+        return check_text(raw, field, max_tokens=self.cfg.lm.max_text_tokens,
+                          vocab_size=self.cfg.lm.vocab_size, tokenizer=tokenizer, base=base)
+
+    def _as_text(self, t, field: str, base: int) -> Text:
+        # a Text was validated when it was made; token ids given directly are checked here
+        return t if isinstance(t, Text) else self.check_text(t, field, base=base)
+
+    def _stage_text(self, s: DriveSession, instruction, notice) -> TextUpdate | None:
+        """The session's text after a pending instruction and / or notice (an instruction
+        first: a frame's notice comes after its instruction), prefilled but not committed."""
+        if instruction is None and notice is None:
+            return None
+        if instruction is not None:
+            ins = self._as_text(instruction, "instruction", 0)
+            text = TextKV(s.n_layers, s.text_capacity)        # the instruction replaces all
+            k, v = self._prefill(list(ins.ids), [], [])
+            text.write_segment(k, v, arrival=s.frames_seen, replace=True)
+            upd = TextUpdate(text, [list(ins.ids)], ins.text, [], restart=True)
+        else:
+            upd = TextUpdate(s.text.clone(), [list(x) for x in s.text_ids], s.instruction,
+                             list(s.notices), restart=False)
+        if notice is not None:
+            # a notice is a later text segment; frames from this one on attend to it
+            no = self._as_text(notice, "notice", upd.text.length)
+            k, v = self._prefill(list(no.ids), *upd.text.past())
+            upd.text.write_segment(k, v, arrival=s.frames_seen)
+            upd.text_ids.append(list(no.ids))
+            upd.notices.append(no.text)
+        return upd
 
     @torch.no_grad()
-    def set_instruction(self, state: SessionState, ids: list[int]) -> None:
-        """New navigation instruction: text restarts; the LM's frame cache is cleared (as
-        LMDrive clears its frame buffer); the memory bank is kept."""
-        self._check_text(state, ids, "instruction", 0)
-        k, v = self._prefill(ids, [], [])
-        state.text.write_segment(k, v, arrival=state.frames_seen, replace=True)
-        state.text_ids = [list(ids)]
-        state.vis.clear()
-        state.frames_since_reset = 0
+    def set_instruction(self, session: DriveSession, instruction: Text | list[int]) -> None:
+        """New navigation instruction now (between frames): text restarts; the LM's frame
+        cache is cleared (as LMDrive clears its frame buffer); the memory bank is kept. A
+        frame's own instruction goes to `step` instead."""
+        session.commit_text(self._stage_text(session, instruction, None))
 
     @torch.no_grad()
-    def add_notice(self, state: SessionState, ids: list[int]) -> None:
-        """A notice is a later text segment; frames from the next one on attend to it."""
-        self._check_text(state, ids, "notice", state.text.length)
-        k, v = self._prefill(ids, *state.text.past())
-        state.text.write_segment(k, v, arrival=state.frames_seen)
-        state.text_ids = state.text_ids + [list(ids)]
+    def add_notice(self, session: DriveSession, notice: Text | list[int]) -> None:
+        """A notice now (between frames): a later text segment the next frames attend to."""
+        session.commit_text(self._stage_text(session, None, notice))
 
     def _prefill(self, ids: list[int], past_k, past_v):
         lm = self.cfg.lm
@@ -150,33 +176,53 @@ class VLDrive(nn.Module):
         return self.lm.prefill_text(t, past_k, past_v)
 
     @torch.no_grad()
-    def step(self, states: list[SessionState], feats: torch.Tensor,
-             clear_on_end: bool = True) -> list[StepResult]:
-        """One new frame per session. feats (B, N, C) encoder features, B = len(states).
+    def step(self, sessions: list[DriveSession], feats: torch.Tensor, clear_on_end: bool = True,
+             *, instructions: list | None = None, notices: list | None = None,
+             speeds: list[float | None] | None = None,
+             frame_indices: list[int | None] | None = None) -> list[FrameOutput]:
+        """One new frame per session. feats (B, N, C) encoder features, B = len(sessions).
 
-        Everything is computed before any state is touched, so an exception leaves every
-        session unchanged: the LM writes the new frame's K/V into a per-step `StepKV`, and the
-        commit copies them into the sessions' ring buffers.
+        Per session b (each list aligned with ``sessions``, None entries / lists for none):
+        instructions[b] / notices[b] a `Text` (or token ids) the frame carries, applied before
+        the frame as `set_instruction` / `add_notice` would; speeds[b] the ego speed that the
+        session's controller turns the waypoints into steer / throttle / brake with
+        (FrameOutput.control); frame_indices[b] the client's frame index, recorded.
+
+        Everything is computed before any session is touched, so an exception leaves every
+        session unchanged: pending texts are prefilled into a `TextUpdate`, the LM writes the
+        new frame's K/V into a per-step `StepKV`, the controller steps on a copy; the commit
+        then swaps / copies them into the sessions. A session whose features or outputs are
+        not finite is not committed at all (its text neither); its batch-mates are.
         """
-        B = len(states)
+        B = len(sessions)
         if feats.shape[0] != B:
-            raise ValueError(f"feats: batch {feats.shape[0]} != {B} states")
+            raise ValueError(f"feats: batch {feats.shape[0]} != {B} sessions")
+        for name, xs in (("instructions", instructions), ("notices", notices),
+                         ("speeds", speeds), ("frame_indices", frame_indices)):
+            if xs is not None and len(xs) != B:
+                raise ValueError(f"{name}: {len(xs)} entries != {B} sessions")
         if self.cfg.lm.attention != "ddia":
             raise ValueError("lm.attention: incremental steps need 'ddia' (causal is a "
                              "reference mode for checking against a plain LLaMA)")
+        none = [None] * B
+        instructions, notices = instructions or none, notices or none
+        speeds, frame_indices = speeds or none, frame_indices or none
         lm = self.cfg.lm
         feats = feats.to(self.dtype)
+        updates = [self._stage_text(s, i, n) for s, i, n in zip(sessions, instructions, notices)]
+        texts = [u.text if u is not None else s.text for s, u in zip(sessions, updates)]
+        viss = [s.empty_visual() if u is not None and u.restart else s.vis
+                for s, u in zip(sessions, updates)]
         mem_avg = torch.stack([
             memory_average(torch.stack(list(s.memory)) if s.memory else None, feats[b])
-            for b, s in enumerate(states)])                             # (B, N, C)
+            for b, s in enumerate(sessions)])                           # (B, N, C)
         fv, _, _, counts, _, _ = self.connect(feats, mem_avg, sample=False)
         x = torch.cat([fv[b, :n] for b, n in enumerate(counts)], dim=0)  # (Σn, H)
-        from .kv_cache import StepKV
-        for s, n in zip(states, counts):
-            s.vis.check_room(n)
-        kv = StepKV([s.text for s in states], [s.vis for s in states], counts, lm.n_layers,
-                    lm.n_kv_heads, lm.head_dim, x.dtype, x.device)
-        h = self.lm.step_visual(x, counts, [s.vis.next_pos for s in states], kv)
+        for v, n in zip(viss, counts):
+            v.check_room(n)
+        kv = StepKV(texts, viss, counts, lm.n_layers, lm.n_kv_heads, lm.head_dim, x.dtype,
+                    x.device)
+        h = self.lm.step_visual(x, counts, [v.next_pos for v in viss], kv)
         last = torch.tensor(counts).cumsum(0) - 1
         wp, end = self.heads(h[last])                                   # (B, K, 2), (B, 2)
         p_end = torch.softmax(end.float(), dim=-1)[:, 1].tolist()
@@ -186,32 +232,30 @@ class VLDrive(nn.Module):
         # (every layer is per row, attention per session) and commit as usual.
         ok = (torch.isfinite(feats).flatten(1).all(1) & torch.isfinite(wp).flatten(1).all(1)
               & torch.isfinite(end).all(1)).tolist()
+        rows = [kv.new_rows(b) if ok[b] else None for b in range(B)]   # (L, 2, nkv, n_b, d)
+        controls: list[tuple[Controller, ControlOutput] | None] = []
+        wp_np = wp.cpu().numpy() if any(sp is not None for sp in speeds) else None
+        for b, (s, sp) in enumerate(zip(sessions, speeds)):
+            if sp is None or not ok[b]:
+                controls.append(None)
+                continue
+            ctrl = s.controller.copy()                  # the PID windows commit with the rest
+            controls.append((ctrl, ctrl.step(wp_np[b], sp)))
 
         # ---- commit: from here on nothing can fail halfway
         out = []
-        for b, s in enumerate(states):
+        for b, s in enumerate(sessions):
             if not ok[b]:
-                out.append(StepResult(wp[b], end[b], p_end[b], False, counts[b], False, 0,
-                                      ok=False))
+                out.append(FrameOutput(wp[b], end[b], p_end[b], False, counts[b], False, 0,
+                                       ok=False))
                 continue
-            s.memory.append(feats[b])
-            while len(s.memory) > s.memory_frames:
-                s.memory.popleft()
-            committed = s.commits_next
-            evicted = 0
-            if committed:
-                # the next frame sees at most window−1 cached frames plus itself
-                evicted = s.vis.commit(kv.new_rows(b))
-            s.frames_seen += 1
-            s.frames_since_reset += 1
+            s.commit_text(updates[b])
             fired = p_end[b] > self.cfg.end_threshold
-            if fired and clear_on_end:
-                s.vis.clear()
-                s.text.truncate(1)                 # notices go, the instruction stays
-                s.text_ids = s.text_ids[:1]
-                s.frames_since_reset = 0
-            out.append(StepResult(wp[b], end[b], p_end[b], fired, counts[b], committed,
-                                  evicted))
+            ctrl, control = controls[b] or (None, None)
+            committed, evicted = s.commit_frame(feats[b], rows[b], fired, clear_on_end, ctrl,
+                                                frame_indices[b])
+            out.append(FrameOutput(wp[b], end[b], p_end[b], fired, counts[b], committed,
+                                   evicted, control=control))
         return out
 
     # ------------------------------------------------------------------ training / reference
