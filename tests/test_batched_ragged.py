@@ -4,15 +4,16 @@
     stride and a non-stride frame) equals the full forward (forward_clip) ≤ 1e-4 fp32;
 (b) sessions at different cache lengths, stride phases, windows and strides, with an
     instruction change and notices applied to some of them mid-run, batched = alone;
-plus the ring buffer itself, layer-group loading, and clone independence.
+plus layer-group loading and caches made under inference mode. Texts reach the model between
+frames or with their frame (`via`), both ways equal. The caches alone: tests/test_kv_cache.py;
+the session object (clone, a failed step): tests/test_session.py.
 """
 import pytest
 import torch
 
+from model_helpers import decisive_model
+
 from vldrive import kv_cache
-from vldrive.config import VLDriveConfig
-from vldrive.kv_cache import VisualKV
-from vldrive.model import VLDrive
 
 TOL = 1e-4
 INSTR = [5, 17, 33, 2, 9, 41]
@@ -21,19 +22,7 @@ NOTICES = {13: [7, 8, 99], 36: [120, 3]}
 
 @pytest.fixture(scope="module")
 def model():
-    torch.manual_seed(0)
-    cfg = VLDriveConfig.from_name("vldrive-tiny")
-    m = VLDrive(cfg).eval()
-    with torch.no_grad():      # a decisive scorer: kept counts vary from frame to frame
-        for lin in [*m.scorer.local_mlp, *m.scorer.score_mlp]:
-            if isinstance(lin, torch.nn.Linear):
-                lin.weight.normal_(0.0, 2.0 / lin.in_features ** 0.5)
-                lin.bias.zero_()
-        e = cfg.encoder
-        lp = m.scorer(torch.randn(64, e.n_tokens, e.d_model,
-                                  generator=torch.Generator().manual_seed(0)))
-        m.scorer.score_mlp[-1].bias[1] -= (lp[..., 1] - lp[..., 0]).quantile(0.7)
-    return m
+    return decisive_model()
 
 
 def feats_for(model, T, seed):
@@ -41,16 +30,19 @@ def feats_for(model, T, seed):
     return torch.randn(1, T, e.n_tokens, e.d_model, generator=torch.Generator().manual_seed(seed))
 
 
-def test_stride2_stream_with_notices_and_eviction_equals_full(model):
+@pytest.mark.parametrize("via", ["between", "step"])
+def test_stride2_stream_with_notices_and_eviction_equals_full(model, via):
     T, window, stride = 60, 6, 2
     feats = feats_for(model, T, seed=21)
-    st = model.new_state(frame_window=window, lm_frame_stride=stride)
+    st = model.new_session(frame_window=window, lm_frame_stride=stride)
     model.set_instruction(st, INSTR)
     outs, wrapped = [], False
     for t in range(T):
-        if t in NOTICES:
-            model.add_notice(st, NOTICES[t])
-        outs.append(model.step([st], feats[:, t], clear_on_end=False)[0])
+        notice = NOTICES.get(t)
+        if notice is not None and via == "between":
+            model.add_notice(st, notice)
+            notice = None
+        outs.append(model.step([st], feats[:, t], clear_on_end=False, notices=[notice])[0])
         wrapped |= st.vis.start + st.vis.n_tokens > st.vis.capacity
     assert wrapped, "the ring buffer should have wrapped around"
     assert st.vis.n_frames == window - 1 and sum(o.evicted_frames for o in outs) > 0
@@ -73,7 +65,7 @@ def test_stride2_stream_with_notices_and_eviction_equals_full(model):
 
 
 def _preroll(model, seed, frames, window, stride, instr):
-    st = model.new_state(frame_window=window, lm_frame_stride=stride)
+    st = model.new_session(frame_window=window, lm_frame_stride=stride)
     model.set_instruction(st, instr)
     f = feats_for(model, frames, seed)
     for t in range(frames):
@@ -94,8 +86,22 @@ def _apply(model, st, kind, ids):
     (model.set_instruction if kind == "instruction" else model.add_notice)(st, ids)
 
 
+def _step(model, states, feats, events, via):
+    """One joint step; events [(b, kind, ids)] applied before it (between frames) or passed
+    with the frame."""
+    pending = {"instruction": [None] * len(states), "notice": [None] * len(states)}
+    for b, kind, ids in events:
+        if via == "between":
+            _apply(model, states[b], kind, ids)
+        else:
+            pending[kind][b] = ids
+    return model.step(states, feats, clear_on_end=False, instructions=pending["instruction"],
+                      notices=pending["notice"])
+
+
+@pytest.mark.parametrize("via", ["between", "step"])
 @pytest.mark.parametrize("group_bytes", [64 << 20, 1])     # all layers at once / one by one
-def test_batched_equals_alone_ragged_phases_and_events(model, monkeypatch, group_bytes):
+def test_batched_equals_alone_ragged_phases_and_events(model, monkeypatch, group_bytes, via):
     monkeypatch.setattr(kv_cache.StepKV.__init__, "__defaults__", (group_bytes,))
     K = 7
     states = [_preroll(model, 100 + i, *s) for i, s in enumerate(SESSIONS)]
@@ -106,16 +112,12 @@ def test_batched_equals_alone_ragged_phases_and_events(model, monkeypatch, group
     feats = [feats_for(model, K, seed=500 + i) for i in range(len(states))]
     together = []
     for t in range(K):
-        for b, kind, ids in EVENTS.get(t, []):
-            _apply(model, states[b], kind, ids)
         batch = torch.cat([f[:, t] for f in feats], dim=0)
-        together.append(model.step(states, batch, clear_on_end=False))
+        together.append(_step(model, states, batch, EVENTS.get(t, []), via))
     for b, st in enumerate(alone_states):
         for t in range(K):
-            for bb, kind, ids in EVENTS.get(t, []):
-                if bb == b:
-                    _apply(model, st, kind, ids)
-            a = model.step([st], feats[b][:, t], clear_on_end=False)[0]
+            mine = [(0, kind, ids) for bb, kind, ids in EVENTS.get(t, []) if bb == b]
+            a = _step(model, [st], feats[b][:, t], mine, via)[0]
             g = together[t][b]
             assert (a.kept_tokens, a.committed, a.evicted_frames) == \
                 (g.kept_tokens, g.committed, g.evicted_frames), (b, t)
@@ -127,42 +129,10 @@ def test_batched_equals_alone_ragged_phases_and_events(model, monkeypatch, group
     assert max(len({r.kept_tokens for r in step}) for step in together) > 1
 
 
-def test_ring_buffer_keeps_the_newest_frames():
-    vis = VisualKV(n_layers=2, max_frames=3, tokens_per_frame=4)
-    frames = []
-    for i, n in enumerate([4, 1, 3, 4, 2, 4, 4, 1]):
-        new = torch.full((2, 2, 1, n, 2), float(i)) + torch.arange(n).view(1, 1, 1, n, 1) / 10
-        frames.append(new)
-        evicted = vis.commit(new)
-        assert evicted == (1 if i >= 3 else 0)
-        live = torch.empty(2, 2, 1, vis.n_tokens, 2)
-        vis.copy_live_to(live)
-        assert torch.equal(live, torch.cat(frames[-3:], dim=3))
-    assert vis.capacity == 12 and vis.next_pos == 23
-    one = VisualKV(n_layers=1, max_frames=0, tokens_per_frame=4)     # frame_window 1
-    assert one.commit(torch.zeros(1, 2, 1, 3, 2)) == 1 and one.n_tokens == 0
-    assert one.next_pos == 3
-
-
-def test_clone_is_independent_and_nbytes_counted(model):
-    st = _preroll(model, 7, 5, 40, 1, INSTR)
-    assert st.nbytes() > 0
-    snap = st.clone()
-    f = feats_for(model, 3, seed=8)
-    model.add_notice(st, [9, 9])
-    for t in range(3):
-        model.step([st], f[:, t], clear_on_end=False)
-    fresh = _preroll(model, 7, 5, 40, 1, INSTR)
-    a = model.step([snap], f[:, 0], clear_on_end=False)[0]
-    b = model.step([fresh], f[:, 0], clear_on_end=False)[0]
-    assert torch.equal(a.waypoints, b.waypoints)
-    assert snap.text.length == len(INSTR) and snap.vis.n_frames == 6
-
-
 def test_step_under_inference_mode_then_no_grad(model):
     """Caches allocated under torch.inference_mode (as the server steps) stay writable by a
     later notice / step outside it."""
-    st = model.new_state()
+    st = model.new_session()
     f = feats_for(model, 3, seed=4)
     with torch.inference_mode():
         model.set_instruction(st, INSTR)

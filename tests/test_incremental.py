@@ -1,29 +1,19 @@
-"""Incremental serving steps equal the full forward over the same sequence (fp32, ≤ 1e-4)."""
+"""Incremental serving steps equal the full forward over the same sequence (fp32, ≤ 1e-4).
+
+A notice or instruction change reaches the model either between frames (`add_notice` /
+`set_instruction`) or with its frame (`step(..., notices=, instructions=)`, as the server
+sends it); `via` runs the equivalence tests both ways."""
 import pytest
 import torch
 
-from vldrive.config import VLDriveConfig
-from vldrive.model import VLDrive
+from model_helpers import decisive_model
 
 TOL = 1e-4
 
 
 @pytest.fixture(scope="module")
 def model():
-    torch.manual_seed(0)
-    cfg = VLDriveConfig.from_name("vldrive-tiny")
-    m = VLDrive(cfg).eval()
-    # make the scorer decisive enough that kept counts vary clearly from frame to frame
-    with torch.no_grad():
-        for lin in [*m.scorer.local_mlp, *m.scorer.score_mlp]:
-            if isinstance(lin, torch.nn.Linear):
-                lin.weight.normal_(0.0, 2.0 / lin.in_features ** 0.5)
-                lin.bias.zero_()
-        # centre the keep/drop margin so about 30% of random tokens are kept
-        e = cfg.encoder
-        lp = m.scorer(torch.randn(64, e.n_tokens, e.d_model, generator=torch.Generator().manual_seed(0)))
-        m.scorer.score_mlp[-1].bias[1] -= (lp[..., 1] - lp[..., 0]).quantile(0.7)
-    return m
+    return decisive_model()
 
 
 def clip_feats(model, T, seed):
@@ -36,14 +26,16 @@ INSTR = [5, 17, 33, 2, 9, 41]
 NOTICE = [7, 8, 99]
 
 
-def run_stream(model, feats, *, window, stride, notice_at=None, instr=INSTR):
-    st = model.new_state(frame_window=window, lm_frame_stride=stride)
+def run_stream(model, feats, *, window, stride, notice_at=None, instr=INSTR, via="between"):
+    st = model.new_session(frame_window=window, lm_frame_stride=stride)
     model.set_instruction(st, instr)
     outs = []
     for t in range(feats.shape[1]):
-        if notice_at is not None and t == notice_at:
-            model.add_notice(st, NOTICE)
-        outs.append(model.step([st], feats[:, t], clear_on_end=False)[0])
+        notice = NOTICE if notice_at is not None and t == notice_at else None
+        if notice is not None and via == "between":
+            model.add_notice(st, notice)
+            notice = None
+        outs.append(model.step([st], feats[:, t], clear_on_end=False, notices=[notice])[0])
     return st, outs
 
 
@@ -54,11 +46,12 @@ def texts_for(notice_at):
     return [segs]
 
 
+@pytest.mark.parametrize("via", ["between", "step"])
 @pytest.mark.parametrize("window,notice_at", [(1000, None), (1000, 20), (40, 20)])
-def test_stride1_stream_equals_full(model, window, notice_at):
+def test_stride1_stream_equals_full(model, window, notice_at, via):
     T = 60
     feats = clip_feats(model, T, seed=window + (notice_at or 0))
-    st, outs = run_stream(model, feats, window=window, stride=1, notice_at=notice_at)
+    st, outs = run_stream(model, feats, window=window, stride=1, notice_at=notice_at, via=via)
     with torch.no_grad():
         full = model.forward_clip(feats, texts_for(notice_at), window=window, sample=False)
     counts = set()
@@ -86,11 +79,12 @@ def test_window_changes_outputs(model):
     assert (a.waypoints[0, 45:] - b.waypoints[0, 45:]).abs().max() > 1e-4
 
 
+@pytest.mark.parametrize("via", ["between", "step"])
 @pytest.mark.parametrize("window", [1000, 10])
-def test_stride2_newest_predicted_committed_on_stride(model, window):
+def test_stride2_newest_predicted_committed_on_stride(model, window, via):
     T = 30
     feats = clip_feats(model, T, seed=7)
-    st, outs = run_stream(model, feats, window=window, stride=2, notice_at=9)
+    st, outs = run_stream(model, feats, window=window, stride=2, notice_at=9, via=via)
     for t, o in enumerate(outs):
         assert o.committed == (t % 2 == 0)
         lm_frames = torch.tensor([[(f % 2 == 0 and f < t) or f == t for f in range(T)]])
@@ -110,7 +104,7 @@ def test_memory_bank_takes_every_frame_and_matters(model):
     z = model.cfg.mefa.memory_frames
     assert len(st.memory) == z
     assert torch.equal(torch.stack(list(st.memory)), feats[0, -z:])
-    fresh = model.new_state()
+    fresh = model.new_session()
     model.set_instruction(fresh, INSTR)
     with torch.no_grad():
         a = model.step([st.clone()], feats[:, -1], clear_on_end=False)[0]
@@ -129,7 +123,7 @@ def test_batched_steps_equal_alone(model):
         alone.append((st, outs))
     states = []
     for ins in instrs:
-        s = model.new_state(frame_window=5, lm_frame_stride=2)
+        s = model.new_session(frame_window=5, lm_frame_stride=2)
         model.set_instruction(s, ins)
         states.append(s)
     for t in range(T):
@@ -154,7 +148,7 @@ def test_batched_steps_equal_alone(model):
 
 def test_end_of_instruction_clears_cache_and_notice(model):
     feats = clip_feats(model, 6, seed=5)
-    st = model.new_state()
+    st = model.new_session()
     model.set_instruction(st, INSTR)
     model.add_notice(st, NOTICE)
     for t in range(5):
@@ -173,38 +167,21 @@ def test_end_of_instruction_clears_cache_and_notice(model):
     assert st.commits_next              # the next frame starts a new LM sequence
 
 
-def test_instruction_change_clears_visual_keeps_memory(model):
+@pytest.mark.parametrize("via", ["between", "step"])
+def test_instruction_change_clears_visual_keeps_memory(model, via):
     feats = clip_feats(model, 5, seed=6)
     st, _ = run_stream(model, feats, window=40, stride=1)
-    model.set_instruction(st, [1, 2, 3])
-    assert st.vis.n_frames == 0 and len(st.memory) == 5 and st.text_ids == [[1, 2, 3]]
-    # the next step equals a full forward over a fresh sequence with the same memory history
     nxt = clip_feats(model, 1, seed=99)
-    r = model.step([st], nxt[:, 0], clear_on_end=False)[0]
+    if via == "between":
+        model.set_instruction(st, [1, 2, 3])
+        assert st.vis.n_frames == 0 and len(st.memory) == 5 and st.text_ids == [[1, 2, 3]]
+        r = model.step([st], nxt[:, 0], clear_on_end=False)[0]
+    else:               # the frame carries the instruction: applied before the frame, inside
+        r = model.step([st], nxt[:, 0], clear_on_end=False, instructions=[[1, 2, 3]])[0]
+        assert st.vis.n_frames == 1 and len(st.memory) == 6 and st.text_ids == [[1, 2, 3]]
+    # the next step equals a full forward over a fresh sequence with the same memory history
     allf = torch.cat([feats, nxt], dim=1)
     lm_frames = torch.tensor([[False] * 5 + [True]])
     with torch.no_grad():
         full = model.forward_clip(allf, [[(0, [1, 2, 3])]], lm_frames=lm_frames, sample=False)
     assert (r.waypoints - full.waypoints[0, 5]).abs().max().item() <= TOL
-
-
-def test_failed_step_leaves_state_untouched(model):
-    feats = clip_feats(model, 4, seed=8)
-    st, _ = run_stream(model, feats, window=40, stride=1)
-    snap = st.clone()
-    with pytest.raises(RuntimeError):
-        model.step([st], torch.randn(1, 5, 7))          # wrong feature shape
-    assert st.frames_seen == snap.frames_seen and st.vis.n_tokens == snap.vis.n_tokens
-    assert len(st.memory) == len(snap.memory)
-    a = model.step([st], feats[:, 0], clear_on_end=False)[0]
-    b = model.step([snap], feats[:, 0], clear_on_end=False)[0]
-    assert torch.equal(a.waypoints, b.waypoints)
-
-
-def test_text_limits_named(model):
-    st = model.new_state()
-    with pytest.raises(ValueError, match=r"^instruction: 129 text tokens exceed the limit of 128"):
-        model.set_instruction(st, [1] * 129)
-    with pytest.raises(ValueError, match=r"^notice: token id 512 outside the vocabulary"):
-        model.add_notice(st, [512])
-    assert st.text.length == 0

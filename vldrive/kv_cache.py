@@ -19,8 +19,8 @@ StepKV: the K/V of one batched step — every session's text and visual keys cop
 (all layers in one copy per cache) into a padded batch tensor with room for the new frame, which
 each layer writes into it. Nothing in a session's state is touched until `VisualKV.commit`.
 
-Buffers are allocated outside inference mode, so they can be written in place whether or not the
-caller runs under `torch.inference_mode()`.
+Buffers are allocated (once per session and cache, zeroed) outside inference mode, so they can be
+written in place whether or not the caller runs under `torch.inference_mode()`.
 """
 from __future__ import annotations
 
@@ -30,8 +30,10 @@ import torch
 
 
 def _empty(shape, dtype, device) -> torch.Tensor:
+    # zeroed, not torch.empty: the rows past the live region are never read, but a session's
+    # state is then a deterministic function of its inputs, bit for bit (tests compare it)
     with torch.inference_mode(False):
-        return torch.empty(shape, dtype=dtype, device=device)
+        return torch.zeros(shape, dtype=dtype, device=device)
 
 
 class TextKV:
