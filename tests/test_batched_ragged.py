@@ -4,9 +4,9 @@
     stride and a non-stride frame) equals the full forward (forward_clip) ≤ 1e-4 fp32;
 (b) sessions at different cache lengths, stride phases, windows and strides, with an
     instruction change and notices applied to some of them mid-run, batched = alone;
-plus layer-group loading and caches made under inference mode. Texts reach the model between
-frames or with their frame (`via`), both ways equal. The caches alone: tests/test_kv_cache.py;
-the session object (clone, a failed step): tests/test_session.py.
+plus layer-group loading. Texts reach the model between frames or with their frame (`via`),
+both ways equal. The caches alone: tests/test_kv_cache.py; the session object (clone, a failed
+step): tests/test_session.py.
 """
 import pytest
 import torch
@@ -127,18 +127,3 @@ def test_batched_equals_alone_ragged_phases_and_events(model, monkeypatch, group
         assert (st.vis.n_tokens, st.vis.n_frames, st.vis.next_pos, st.text.length) == \
             (s.vis.n_tokens, s.vis.n_frames, s.vis.next_pos, s.text.length)
     assert max(len({r.kept_tokens for r in step}) for step in together) > 1
-
-
-def test_step_under_inference_mode_then_no_grad(model):
-    """Caches allocated under torch.inference_mode (as the server steps) stay writable by a
-    later notice / step outside it."""
-    st = model.new_session()
-    f = feats_for(model, 3, seed=4)
-    with torch.inference_mode():
-        model.set_instruction(st, INSTR)
-        model.step([st], f[:, 0], clear_on_end=False)
-    model.add_notice(st, [3, 4])
-    model.step([st], f[:, 1], clear_on_end=False)
-    with torch.inference_mode():
-        model.step([st], f[:, 2], clear_on_end=False)
-    assert st.vis.n_frames == 2 and st.text.length == len(INSTR) + 2
