@@ -10,10 +10,11 @@ vehicle's PID controller, and resolves the callers' futures.
 
 A session has at most one operation in flight (SessionStore.acquire); a rejected request never
 reaches the worker, so it leaves the session exactly as it was. The engine never changes a
-session's model state itself: a frame's instruction / notice and the controller go to
-`VLDrive.step` with the frame, which commits each session only if its step succeeded. A client that goes away
-mid-step changes nothing: the step completes or is dropped as a whole, and the next frame must
-carry a larger frame index either way.
+session's model state itself: a frame's instruction / notice and the speed for the controller
+go to `VLDrive.step` with the frame, which commits each session only if its step succeeded (a
+failed step leaves it, texts included, exactly as it was). A client that goes away mid-step
+changes nothing: the step completes or is dropped as a whole, and the next frame must carry a
+larger frame index either way.
 """
 from __future__ import annotations
 

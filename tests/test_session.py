@@ -262,12 +262,14 @@ def test_check_text_one_validation(tok):
     t = check_text("Turn left.".encode(), "instruction", **lim)
     assert t == Text("Turn left.", tuple(tok.encode("Turn left.")))
     assert check_text([3, 4], "notice", **lim) == Text("", (3, 4))
-    n = len(t.ids)
-    with pytest.raises(FieldError) as e:
-        check_text("Turn left at the next intersection.", "notice", base=16 - n, **lim)
+    text = "Turn left at the next intersection."
+    n = len(tok.encode(text))
+    assert check_text(text, "notice", base=16 - n, **lim).ids == tuple(tok.encode(text))
+    with pytest.raises(FieldError) as e:             # one token more than the budget left
+        check_text(text, "notice", base=17 - n, **lim)
     assert e.value.field == "notice"
-    assert str(e.value).startswith(f"notice: {16 - n + len(tok.encode('Turn left at the next intersection.'))} "
-                                   f"text tokens exceed the limit of 16 ({16 - n} already")
+    assert str(e.value) == f"notice: 17 text tokens exceed the limit of 16 ({17 - n} already " \
+                           f"in this session)"
     for raw, msg in [("   ", "instruction: must not be empty"),
                      (b"\xff", "instruction: not valid UTF-8"),
                      (7, "instruction: must be a string, got int"),
