@@ -42,6 +42,7 @@ import re
 import threading
 import time
 import weakref
+from urllib.parse import urlsplit
 from dataclasses import dataclass, field as dc_field
 from typing import Any
 
@@ -1033,6 +1034,7 @@ class AsyncClient:
             return False
 
     async def close(self) -> None:
+        self.close_lanes()
         if self._http is not None:
             await self._http.aclose()
         if self._channel is not None:
@@ -1043,6 +1045,58 @@ class AsyncClient:
 
     async def __aexit__(self, *exc) -> None:
         await self.close()
+
+    # -- the fast path (load generation; the section "fast transport" below)
+    async def step_fast(self, session_id: str, body, *, lane=None) -> StepResult:
+        """Send a pre-serialised protobuf StepRequest on the cheapest path this client has:
+        what one light process driving many vehicles needs. → StepResult, or the typed error.
+
+        `body`: bytes, or a sequence of serialised StepRequests that protobuf merges into one
+        (e.g. the sensors encoded once and a small per-frame header from `step_request`); over
+        REST the pieces are written one after the other, never joined.
+
+        REST with `lane` (any hashable: a vehicle's number) goes over that lane's own keep-alive
+        HTTP/1.1 connection (`_Http1Conn`, opened on first use, reopened when the server closed
+        it): one request at a time per lane, so a vehicle waits only for its own answers, at a
+        fraction of httpx's cost per request. Plain http only: https, or no lane, is `step_raw`
+        through httpx. gRPC: unary Step, `session_id` appended to the body (protobuf's
+        last-one-wins), `lane` unused. The client's `timeout` holds on every path (None: none;
+        a caller with its own deadline, like the load generator, passes None)."""
+        parts = ((body,) if isinstance(body, (bytes, bytearray, memoryview))
+                 else tuple(body))
+        if self._http is None:
+            return await self.step_msg(b"".join((*parts, patch_step_proto(b"", session_id))))
+        conn = self._lane(lane)
+        if conn is None:
+            return await self.step_raw(session_id, b"".join(parts), PROTO)
+        try:
+            async with asyncio.timeout(self.timeout):
+                resp = await conn.request("POST", f"/v1/sessions/{session_id}/steps", parts,
+                                          PROTO, PROTO)
+        except TimeoutError:
+            raise DeadlineExceeded(f"client: no answer within {self.timeout} s "
+                                   f"(lane {lane!r})") from None
+        return _RestCodec.parse(resp, pb.StepResponse, StepResult.from_pb, StepResult.from_json)
+
+    def _lane(self, lane) -> "_Http1Conn | None":
+        """The keep-alive connection of `lane` (None: no lane, or not plain http)."""
+        if lane is None or self._http is None:
+            return None
+        lanes = self.__dict__.setdefault("_lanes", {})
+        conn = lanes.get(lane)
+        if conn is None:
+            u = urlsplit(_rest_url(self.url))
+            if u.scheme != "http":
+                return None
+            conn = lanes[lane] = _Http1Conn(u.hostname or "localhost", u.port or 80, u.netloc,
+                                            u.path.rstrip("/"),
+                                            {**_headers(None), **dict(self._md or ())})
+        return conn
+
+    def close_lanes(self) -> None:
+        """Close every lane's connection (`close` does; a later `step_fast` reopens)."""
+        for conn in self.__dict__.pop("_lanes", {}).values():
+            conn.close()
 
 
 class AsyncDriveStream:
@@ -1142,3 +1196,97 @@ class AsyncDriveStream:
 
     async def __aexit__(self, *exc) -> None:
         await self.close()
+
+
+# ============================================================================ fast transport
+class _Http1Conn:
+    """One keep-alive HTTP/1.1 connection over asyncio streams, one request at a time: the
+    lanes of `AsyncClient.step_fast`. Answers come back as `httpx.Response`s so that the SDK's
+    one parser (`_RestCodec.parse`) reads them as it reads httpx's; a connection that cannot
+    be made or breaks is a `TransportError`. A request on a reused connection the server had
+    closed while it was idle (nothing was read) is retried once on a fresh one."""
+
+    def __init__(self, host: str, port: int, hosthdr: str, prefix: str, headers: dict):
+        self.host, self.port, self.prefix = host, port, prefix
+        self.extra = (f"Host: {hosthdr}\r\n" + "".join(
+            f"{k}: {v}\r\n" for k, v in headers.items())).encode("latin-1")
+        self.r: asyncio.StreamReader | None = None
+        self.w: asyncio.StreamWriter | None = None
+        self.used = False
+
+    def close(self) -> None:
+        if self.w is not None:
+            try:
+                self.w.close()
+            except Exception:          # noqa: BLE001 (already gone)
+                pass
+        self.r = self.w = None
+
+    async def request(self, method: str, path: str, parts=(), ctype: str | None = None,
+                      accept: str | None = None) -> httpx.Response:
+        for attempt in (0, 1):
+            fresh = self.w is None or self.w.is_closing()
+            try:
+                if fresh:
+                    self.close()
+                    self.r, self.w = await asyncio.open_connection(self.host, self.port,
+                                                                   limit=1 << 20)
+                    self.used = False
+                head = (f"{method} {self.prefix}{path} HTTP/1.1\r\n"
+                        f"Content-Length: {sum(len(p) for p in parts)}\r\n")
+                if ctype:
+                    head += f"Content-Type: {ctype}\r\n"
+                if accept:
+                    head += f"Accept: {accept}\r\n"
+                self.w.write(head.encode("latin-1") + self.extra + b"\r\n")
+                for p in parts:
+                    if p:
+                        self.w.write(p)
+                await self.w.drain()
+                try:
+                    raw = await self.r.readuntil(b"\r\n\r\n")
+                except asyncio.IncompleteReadError as e:
+                    if not e.partial and self.used and attempt == 0:
+                        self.close()       # closed while idle: the request was never read
+                        continue
+                    raise
+                self.used = True
+                lines = raw.decode("latin-1").split("\r\n")
+                status = int(lines[0].split(" ", 2)[1])
+                hdr = []
+                for ln in lines[1:]:
+                    if ln:
+                        k, _, v = ln.partition(":")
+                        hdr.append((k.strip().lower(), v.strip()))
+                h = dict(hdr)
+                if "content-length" in h:
+                    data = await self.r.readexactly(int(h["content-length"]))
+                elif "chunked" in h.get("transfer-encoding", "").lower():
+                    chunks = []
+                    while True:
+                        size = int((await self.r.readuntil(b"\r\n")).split(b";")[0], 16)
+                        if size == 0:
+                            await self.r.readuntil(b"\r\n")
+                            break
+                        chunks.append(await self.r.readexactly(size))
+                        await self.r.readexactly(2)
+                    data = b"".join(chunks)
+                    hdr = [(k, v) for k, v in hdr if k != "transfer-encoding"]
+                elif status in (204, 304) or method == "HEAD":
+                    data = b""
+                else:
+                    data = await self.r.read()
+                    self.close()
+                if h.get("connection", "").lower() == "close":
+                    self.close()
+                return httpx.Response(status, headers=hdr, content=data)
+            except (ConnectionError, asyncio.IncompleteReadError, OSError) as e:
+                self.close()
+                if isinstance(e, (BrokenPipeError, ConnectionResetError)) and self.used \
+                        and attempt == 0 and not fresh:
+                    continue
+                raise TransportError(f"transport: {type(e).__name__}: {e}") from None
+            except BaseException:
+                self.close()               # cancelled or timed out mid-request: state unknown
+                raise
+        raise TransportError("transport: connection closed by the server")

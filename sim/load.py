@@ -44,15 +44,16 @@ a duration, stopped at the first saturated step: achieved < 90% of offered or p9
 deadline). Churn: at a fixed total rate, a random vehicle leaves (its session is closed) and a
 new one joins (a new session, frame index from 0, in closed mode a new route).
 
-Transports: REST (`http://host:port`, protobuf bodies; a small keep-alive HTTP/1.1 client of
-its own per vehicle, or httpx) and gRPC (`host:port`, unary Step over grpc.aio with
-pre-serialised bytes). No torch, no server code: only the generated `wire.v1` messages.
+Transports, all through the SDK (`sim.client.AsyncClient`, its typed results and errors):
+REST (`http://host:port`, protobuf bodies; by default each vehicle on its own keep-alive
+HTTP/1.1 lane, `step_fast(..., lane=)`, or with `http_client="httpx"` the SDK's httpx pool;
+sessions are opened and closed through httpx) and gRPC (`host:port`, unary Step over grpc.aio
+with the pre-serialised bytes; `grpc_channels` clients, vehicle i on channel i mod n). An error
+is counted under its SDK code (`VLDriveError.code`). No torch, no server code.
 """
 from __future__ import annotations
 
 import asyncio
-import io
-import json
 import math
 import os
 import random
@@ -65,12 +66,8 @@ from urllib.parse import urlsplit
 
 import numpy as np
 
-from wire.v1 import policy_pb2 as pb
-
+from .client import AsyncClient, Frame, StepResult, VLDriveError, encode_step_proto, step_request
 from .report import DEADLINE_MS, LoadReport, StepSamples, summarise
-
-PROTO = "application/x-protobuf"
-_MB64 = 64 * 1024 * 1024
 
 
 # ---------------------------------------------------------------------------- configuration
@@ -203,292 +200,30 @@ class LoadConfig:
 
 
 # ---------------------------------------------------------------------------- wire
-class WireError(Exception):
-    def __init__(self, code: str, message: str = "", http_status: int | None = None):
-        super().__init__(f"{code}: {message}" if message else code)
-        self.code = code
-        self.message = message
-        self.http_status = http_status
-
-
-_HTTP_CODE = {400: "INVALID_ARGUMENT", 401: "UNAUTHENTICATED", 403: "PERMISSION_DENIED",
-              404: "NOT_FOUND", 409: "ABORTED", 413: "PAYLOAD_TOO_LARGE",
-              422: "INVALID_ARGUMENT", 429: "RESOURCE_EXHAUSTED", 500: "INTERNAL",
-              502: "UNAVAILABLE", 503: "UNAVAILABLE", 504: "DEADLINE_EXCEEDED"}
-
-
-def _http_error(status: int, data: bytes) -> WireError:
-    code, msg = None, ""
-    try:
-        err = json.loads(data)["error"]
-        code, msg = err.get("code"), err.get("message", "")
-    except Exception:
-        msg = data[:200].decode("utf-8", "replace")
-    return WireError(code or _HTTP_CODE.get(status, f"HTTP_{status}"), msg, status)
-
-
-class _H1Conn:
-    """One keep-alive HTTP/1.1 connection (one request at a time: a vehicle's own lane)."""
-
-    def __init__(self, host: str, port: int, hosthdr: str, extra: bytes):
-        self.host, self.port, self.hosthdr, self.extra = host, port, hosthdr, extra
-        self.r: asyncio.StreamReader | None = None
-        self.w: asyncio.StreamWriter | None = None
-        self.used = False
-
-    def close(self) -> None:
-        if self.w is not None:
-            try:
-                self.w.close()
-            except Exception:
-                pass
-        self.r = self.w = None
-
-    async def request(self, method: str, target: str, parts=(), ctype: str | None = None,
-                      accept: str | None = None) -> tuple[int, bytes]:
-        for attempt in (0, 1):
-            fresh = self.w is None or self.w.is_closing()
-            try:
-                if fresh:
-                    self.close()
-                    self.r, self.w = await asyncio.open_connection(self.host, self.port,
-                                                                   limit=1 << 20)
-                    self.used = False
-                n = sum(len(p) for p in parts)
-                head = f"{method} {target} HTTP/1.1\r\nHost: {self.hosthdr}\r\nContent-Length: {n}\r\n"
-                if ctype:
-                    head += f"Content-Type: {ctype}\r\n"
-                if accept:
-                    head += f"Accept: {accept}\r\n"
-                self.w.write(head.encode("latin-1") + self.extra + b"\r\n")
-                for p in parts:
-                    if p:
-                        self.w.write(p)
-                await self.w.drain()
-                try:
-                    raw = await self.r.readuntil(b"\r\n\r\n")
-                except asyncio.IncompleteReadError as e:
-                    if not e.partial and self.used and attempt == 0:
-                        # a reused connection the server had closed while idle: the request
-                        # was never read; retry once on a fresh connection
-                        self.close()
-                        continue
-                    raise
-                self.used = True
-                lines = raw.decode("latin-1").split("\r\n")
-                status = int(lines[0].split(" ", 2)[1])
-                hdr = {}
-                for ln in lines[1:]:
-                    if ln:
-                        k, _, v = ln.partition(":")
-                        hdr[k.strip().lower()] = v.strip()
-                if "content-length" in hdr:
-                    data = await self.r.readexactly(int(hdr["content-length"]))
-                elif "chunked" in hdr.get("transfer-encoding", "").lower():
-                    chunks = []
-                    while True:
-                        size = int((await self.r.readuntil(b"\r\n")).split(b";")[0], 16)
-                        if size == 0:
-                            await self.r.readuntil(b"\r\n")
-                            break
-                        chunks.append(await self.r.readexactly(size))
-                        await self.r.readexactly(2)
-                    data = b"".join(chunks)
-                elif status in (204, 304) or method == "HEAD":
-                    data = b""
-                else:
-                    data = await self.r.read()
-                    self.close()
-                if hdr.get("connection", "").lower() == "close":
-                    self.close()
-                return status, data
-            except (ConnectionError, asyncio.IncompleteReadError, OSError) as e:
-                self.close()
-                if isinstance(e, (BrokenPipeError, ConnectionResetError)) and self.used \
-                        and attempt == 0 and not fresh:
-                    continue
-                raise WireError("UNAVAILABLE", f"connection: {e!r}") from None
-            except BaseException:
-                self.close()              # cancelled or timed out mid-request: state unknown
-                raise
-        raise WireError("UNAVAILABLE", "connection: closed by the server")
-
-
-class RestWire:
-    def __init__(self, base_url: str, api_key: str | None, client: str = "raw"):
-        u = urlsplit(base_url)
-        self.base = base_url.rstrip("/")
-        self.host = u.hostname or "localhost"
-        self.port = u.port or (443 if u.scheme == "https" else 80)
-        self.hosthdr = u.netloc
-        self.prefix = u.path.rstrip("/")
-        self.api_key = api_key
-        self.kind = "httpx" if (client == "httpx" or u.scheme == "https") else "raw"
-        self._conns: dict[int, _H1Conn] = {}
-        self._idle: list[_H1Conn] = []        # control requests (lane None): a small pool
-        self._all: set[_H1Conn] = set()
-        self._httpx = None
-
-    async def start(self) -> None:
-        if self.kind == "httpx":
-            import httpx
-            headers = {"authorization": f"Bearer {self.api_key}"} if self.api_key else {}
-            self._httpx = httpx.AsyncClient(
-                base_url=self.base, headers=headers, timeout=None,
-                limits=httpx.Limits(max_connections=None, max_keepalive_connections=None))
-
-    def _new_conn(self) -> _H1Conn:
-        extra = f"Authorization: Bearer {self.api_key}\r\n".encode() if self.api_key else b""
-        c = _H1Conn(self.host, self.port, self.hosthdr, extra)
-        self._all.add(c)
-        return c
-
-    def _conn(self, lane: int) -> _H1Conn:
-        c = self._conns.get(lane)
-        if c is None:
-            c = self._conns[lane] = self._new_conn()
-        return c
-
-    async def _req(self, lane, method, path, parts=(), ctype=None, accept=None):
-        if self._httpx is not None:
-            import httpx
-            headers = {}
-            if ctype:
-                headers["content-type"] = ctype
-            if accept:
-                headers["accept"] = accept
-            try:
-                r = await self._httpx.request(method, path, content=b"".join(parts),
-                                              headers=headers)
-            except httpx.HTTPError as e:
-                raise WireError("UNAVAILABLE", f"connection: {e!r}") from None
-            status, data = r.status_code, r.content
-        elif lane is None:
-            c = self._idle.pop() if self._idle else self._new_conn()
-            try:
-                status, data = await c.request(method, self.prefix + path, parts, ctype, accept)
-            finally:
-                if len(self._idle) < 16:
-                    self._idle.append(c)
-                else:
-                    c.close()
-                    self._all.discard(c)
-        else:
-            status, data = await self._conn(lane).request(method, self.prefix + path, parts,
-                                                          ctype, accept)
-        if status >= 400:
-            raise _http_error(status, data)
-        return data
-
-    async def model_info(self) -> dict:
-        return json.loads(await self._req(None, "GET", "/v1/model"))
-
-    async def create_session(self, lane: int, instruction: str, vehicle_id: str) -> str:
-        body = json.dumps({"instruction": instruction, "vehicle_id": vehicle_id}).encode()
-        d = json.loads(await self._req(lane, "POST", "/v1/sessions", (body,),
-                                       "application/json"))
-        return d["session_id"]
-
-    async def close_session(self, lane: int, sid: str) -> None:
-        await self._req(lane, "DELETE", f"/v1/sessions/{sid}")
-
-    async def step(self, lane: int, sid: str, parts) -> bytes:
-        return await self._req(lane, "POST", f"/v1/sessions/{sid}/steps", parts, PROTO, PROTO)
-
-    async def aclose(self) -> None:
-        for c in self._all:
-            c.close()
-        if self._httpx is not None:
-            await self._httpx.aclose()
-
-
-class GrpcWire:
-    def __init__(self, target: str, api_key: str | None, channels: int = 1):
-        self.target, self.api_key, self.n = target, api_key, max(1, channels)
-        self.md = (("authorization", f"Bearer {api_key}"),) if api_key else None
-
-    async def start(self) -> None:
-        import grpc
-        self._grpc = grpc
-        opts = [("grpc.max_send_message_length", _MB64),
-                ("grpc.max_receive_message_length", _MB64),
-                ("grpc.use_local_subchannel_pool", 1)]
-        self.chans = [grpc.aio.insecure_channel(self.target, options=opts) for _ in range(self.n)]
-        self._step = [c.unary_unary("/vldrive.v1.Policy/Step") for c in self.chans]
-        c = self.chans[0]
-        self._create = c.unary_unary("/vldrive.v1.Policy/CreateSession",
-                                     request_serializer=pb.CreateSessionRequest.SerializeToString,
-                                     response_deserializer=pb.Session.FromString)
-        self._close = c.unary_unary("/vldrive.v1.Policy/CloseSession",
-                                    request_serializer=pb.SessionRef.SerializeToString,
-                                    response_deserializer=pb.CloseSessionResponse.FromString)
-        self._model = c.unary_unary("/vldrive.v1.Policy/GetModel",
-                                    request_serializer=pb.GetModelRequest.SerializeToString,
-                                    response_deserializer=pb.ModelInfo.FromString)
-
-    async def _call(self, fn, req, timeout=None):
-        try:
-            return await fn(req, metadata=self.md, timeout=timeout)
-        except self._grpc.aio.AioRpcError as e:
-            raise WireError(e.code().name, e.details() or "") from None
-
-    async def model_info(self) -> dict:
-        m = await self._call(self._model, pb.GetModelRequest(), timeout=30)
-        return {"preset": m.preset, "dtype": m.dtype, "parameters": m.parameters,
-                "sensor_spec": json.loads(m.sensor_spec_json or "{}"),
-                "limits": json.loads(m.limits_json or "{}")}
-
-    async def create_session(self, lane: int, instruction: str, vehicle_id: str) -> str:
-        s = await self._call(self._create, pb.CreateSessionRequest(
-            instruction=instruction.encode(), vehicle_id=vehicle_id))
-        return s.session_id
-
-    async def close_session(self, lane: int, sid: str) -> None:
-        await self._call(self._close, pb.SessionRef(session_id=sid))
-
-    async def step(self, lane: int, sid: str, parts) -> bytes:
-        body = parts[0] + parts[1] if len(parts) == 2 else b"".join(parts)
-        return await self._call(self._step[lane % self.n], body)
-
-    async def aclose(self) -> None:
-        for c in self.chans:
-            await c.close()
-
-
-def make_wire(transport: str, target: str, api_key: str | None, http_client: str = "raw",
-              grpc_channels: int = 1):
-    if transport == "rest":
-        return RestWire(target, api_key, http_client)
-    return GrpcWire(target, api_key, grpc_channels)
-
-
-# ---------------------------------------------------------------------------- frames
-def _jpeg(arr: np.ndarray, quality: int = 90) -> bytes:
-    from PIL import Image
-    buf = io.BytesIO()
-    Image.fromarray(np.ascontiguousarray(arr, dtype=np.uint8)).save(buf, "JPEG", quality=quality)
-    return buf.getvalue()
+# Everything on the wire goes through the SDK (sim.client): its step bodies, its fast lanes
+# (AsyncClient.step_fast), its StepResult and its typed errors (VLDriveError.code names what
+# the report counts). One subchannel per gRPC channel, so that --grpc-channels spreads the
+# load over that many connections instead of sharing one.
+_GRPC_OPTIONS = [("grpc.max_send_message_length", 64 << 20),
+                 ("grpc.max_receive_message_length", 64 << 20),
+                 ("grpc.use_local_subchannel_pool", 1)]
 
 
 def encode_sensors(frame, image_format: str = "jpeg") -> bytes:
-    """A StepRequest holding only the sensors (cameras, LiDAR, speed), serialised; append a
-    serialised StepRequest with session_id / frame_index / timestamp to make a full request."""
-    msg = pb.StepRequest(speed=float(frame.speed))
-    for name, img in frame.cameras.items():
-        if isinstance(img, (bytes, bytearray, memoryview)):
-            msg.cameras[name].encoded = bytes(img)
-            continue
-        arr = np.asarray(img)
-        if arr.dtype != np.uint8:
-            arr = np.clip(arr, 0, 255).astype(np.uint8)
-        if image_format == "raw":
-            arr = np.ascontiguousarray(arr)
-            msg.cameras[name].raw.CopyFrom(pb.RawImage(data=arr.tobytes(), height=arr.shape[0],
-                                                       width=arr.shape[1], channels=3))
-        else:
-            msg.cameras[name].encoded = _jpeg(arr)
-    msg.lidar = np.ascontiguousarray(frame.lidar, dtype="<f4").tobytes()
-    return msg.SerializeToString()
+    """A serialised StepRequest holding only the sensors (cameras, LiDAR, speed): the SDK's
+    `encode_step_proto` without session, frame index or timestamp. Followed by a per-frame
+    header (session id, frame index, timestamp, texts; `_header`) it is a full request:
+    protobuf merges concatenated messages."""
+    return encode_step_proto("", 0, Frame(frame.cameras, frame.lidar, frame.speed),
+                             image_format=image_format)
+
+
+def _header(session_id: str, frame_index: int, timestamp: float, instruction, notice,
+            deadline_ms: float) -> bytes:
+    """The per-frame part of a replayed request (no sensors: a few dozen bytes)."""
+    no_sensors = Frame(cameras={}, lidar=None, speed=0.0, timestamp=timestamp)
+    return step_request(session_id, frame_index, no_sensors, instruction or None,
+                        notice or None, deadline_ms).SerializeToString()
 
 
 @dataclass
@@ -671,14 +406,14 @@ class LoadGenerator:
             veh.text = (None, None)
         veh.prefix = encode_sensors(f, self.cfg.image_format)
 
-    def _advance(self, veh: _Vehicle, resp) -> bool:
+    def _advance(self, veh: _Vehicle, resp: StepResult | None) -> bool:
         """Closed mode, off the event loop: apply the answer's controls (or hold the last ones
         after an error), render the next frame. → True when the route ended."""
         wps = None
         if resp is not None:
-            veh.control = (float(resp.steer), float(resp.throttle), bool(resp.brake))
+            veh.control = (resp.steer, resp.throttle, resp.brake)
             if len(resp.waypoints):
-                wps = np.array([[w.x, w.y] for w in resp.waypoints], np.float32)
+                wps = resp.waypoints
         veh.sim.apply(*veh.control, waypoints=wps)
         if veh.sim.done:
             return True
@@ -694,27 +429,27 @@ class LoadGenerator:
     async def _create(self, veh: _Vehicle, st: StepSamples) -> str | None:
         t = self.loop.time()
         try:
-            sid = await asyncio.wait_for(self.wire.create_session(
-                veh.lane, self._instruction_for(veh), f"load-{veh.idx}-{veh.generation}"),
+            info = await asyncio.wait_for(self.client.create_session(
+                self._instruction_for(veh), vehicle_id=f"load-{veh.idx}-{veh.generation}"),
                 self.cfg.timeout_s)
-        except (WireError, asyncio.TimeoutError) as e:
+        except (VLDriveError, asyncio.TimeoutError) as e:
             st.sessions_failed += 1
             st.create_errors[getattr(e, "code", "CLIENT_TIMEOUT")] += 1
             return None
         st.create_ms.append((self.loop.time() - t) * 1000)
         st.sessions_opened += 1
-        return sid
+        return info.session_id
 
-    async def _close(self, veh_lane: int | None, sid: str, st: StepSamples) -> None:
+    async def _close(self, sid: str, st: StepSamples) -> None:
         try:
-            await asyncio.wait_for(self.wire.close_session(veh_lane, sid), self.cfg.timeout_s)
+            await asyncio.wait_for(self.client.close_session(sid), self.cfg.timeout_s)
             st.sessions_closed += 1
-        except (WireError, asyncio.TimeoutError):
+        except (VLDriveError, asyncio.TimeoutError):
             pass
 
-    def _close_later(self, lane: int, sid: str, st: StepSamples) -> None:
-        # not on the vehicle's own lane: that one is busy with its next frames
-        t = asyncio.ensure_future(self._close(None, sid, st))
+    def _close_later(self, sid: str, st: StepSamples) -> None:
+        # in the background: the vehicle goes on with its next frames meanwhile
+        t = asyncio.ensure_future(self._close(sid, st))
         self._bg.add(t)
         t.add_done_callback(self._bg.discard)
 
@@ -730,7 +465,7 @@ class LoadGenerator:
         veh.sid = await self._create(veh, st)
         veh.k0 = k
         if old is not None:
-            self._close_later(veh.lane, old, st)
+            self._close_later(old, st)
 
     # -- one vehicle
     async def _vehicle(self, veh: _Vehicle, st: StepSamples, t0: float, t_end: float,
@@ -773,34 +508,27 @@ class LoadGenerator:
                     due = base + k * period
             st.lag_ms.append(max(0.0, now - max(due, free_at)) * 1000.0)
             idx = k - veh.k0
-            tr = pb.StepRequest(session_id=veh.sid, frame_index=idx, timestamp=idx * period,
-                                deadline_ms=cfg.server_deadline_ms)
+            ins = notice = None
             if closed:
                 prefix = veh.prefix
                 ins, notice = veh.text
-                if ins:
-                    tr.instruction = ins.encode() if isinstance(ins, str) else ins
-                if notice:
-                    tr.notice = notice.encode() if isinstance(notice, str) else notice
                 veh.text = (None, None)
             else:
                 prefix = frames[(veh.frame_offset + k) % len(frames)]
-            parts = (prefix, tr.SerializeToString())
+            parts = (prefix, _header(veh.sid, idx, idx * period, ins, notice,
+                                     cfg.server_deadline_ms))
             st.sent += 1
             self.inflight += 1
             t_send = loop.time()
             resp = None
             try:
                 async with asyncio.timeout_at(min(t_send + cfg.timeout_s, t_cut)):
-                    data = await self.wire.step(veh.lane, veh.sid, parts)
-                resp = pb.StepResponse.FromString(data)
-                if resp.HasField("error") and resp.error.code:
-                    raise WireError(resp.error.code, resp.error.message)
+                    resp = await self._step(veh, parts)
             except TimeoutError:
                 resp = None
                 self._error(st, "CUTOFF" if loop.time() >= t_cut - 1e-3 else "CLIENT_TIMEOUT",
                             t0)
-            except WireError as e:
+            except VLDriveError as e:
                 resp = None
                 self._error(st, e.code, t0)
                 if e.code == "NOT_FOUND":
@@ -823,11 +551,9 @@ class LoadGenerator:
                     st.good += 1
                 for d in skipped_due:
                     st.stale_ms.append((t_ans - d) * 1000.0)
-                if resp.HasField("timings"):
-                    tm = resp.timings
-                    st.queue_ms.append(tm.queue_ms)
-                    st.model_ms.append(tm.model_ms)
-                    st.total_ms.append(tm.total_ms)
+                st.queue_ms.append(resp.queue_ms)
+                st.model_ms.append(resp.model_ms)
+                st.total_ms.append(resp.total_ms)
                 if resp.batch_size:
                     st.batch.append(resp.batch_size)
             skipped_due.clear()
@@ -838,6 +564,14 @@ class LoadGenerator:
                 if ended:
                     st.routes_done += 1
                     veh.rejoin = veh.replace = True
+
+    async def _step(self, veh: _Vehicle, parts) -> StepResult:
+        """One frame: gRPC on the vehicle's channel; REST on its own lane (raw client) or
+        through the client's httpx pool (--http-client httpx, and https)."""
+        if self.transport == "grpc":
+            return await self.clients[veh.lane % len(self.clients)].step_fast(veh.sid, parts)
+        lane = veh.lane if self.cfg.http_client == "raw" else None
+        return await self.client.step_fast(veh.sid, parts, lane=lane)
 
     def _error(self, st: StepSamples, code: str, t0: float) -> None:
         st.errors[code] += 1
@@ -950,7 +684,7 @@ class LoadGenerator:
         for t in side:
             t.cancel()
         self._cur_meta = ()
-        closing = asyncio.gather(*(self._close(v.lane, v.sid, st) for v in vehicles
+        closing = asyncio.gather(*(self._close(v.sid, st) for v in vehicles
                                    if v.sid is not None))
         if interrupted:
             try:
@@ -970,9 +704,12 @@ class LoadGenerator:
         self.loop = asyncio.get_running_loop()
         self.pool = ThreadPoolExecutor(max_workers=max(1, cfg.sim_threads),
                                        thread_name_prefix="vldrive-sim")
-        self.wire = make_wire(self.transport, self.target, cfg.api_key, cfg.http_client,
-                              cfg.grpc_channels)
-        await self.wire.start()
+        # no SDK timeout: every request here runs under the generator's own deadline
+        self.clients = [AsyncClient(self.target, self.transport, cfg.api_key, timeout=None,
+                                    image_format=cfg.image_format, max_connections=None,
+                                    grpc_options=_GRPC_OPTIONS)
+                        for _ in range(cfg.grpc_channels if self.transport == "grpc" else 1)]
+        self.client = self.clients[0]
         side = []
         sigterm = False
         try:                      # SIGTERM (docker stop) ends the run like Ctrl-C does
@@ -982,10 +719,12 @@ class LoadGenerator:
             pass
         try:
             try:
-                info = await asyncio.wait_for(self.wire.model_info(), 30)
-            except (WireError, asyncio.TimeoutError, OSError) as e:
+                m = await asyncio.wait_for(self.client.model_info(), 30)
+            except (VLDriveError, asyncio.TimeoutError, OSError) as e:
                 raise LoadError(f"cannot reach the server at {self.target} over "
                                 f"{self.transport}: {e}") from None
+            info = {"preset": m.preset, "dtype": m.dtype, "parameters": m.parameters,
+                    "sensor_spec": m.sensor_spec, "limits": m.limits}
             self._spec = info["sensor_spec"]
             if cfg.mode == "closed":
                 try:
@@ -1049,7 +788,8 @@ class LoadGenerator:
                 t.cancel()
             self._clear_progress()
             await asyncio.gather(*side, return_exceptions=True)
-            await self.wire.aclose()
+            for c in self.clients:
+                await c.close()
             self.pool.shutdown(wait=False, cancel_futures=True)
 
 
