@@ -159,6 +159,111 @@ def test_closed_mode_drives_simulated_vehicles(rest_url):
     assert rep.config["mode"] == "closed" and s["ok"] >= 0.9 * s["offered_frames"], s
 
 
+def test_replay_over_the_sdks_httpx_pool(rest_url):
+    """--http-client httpx: the same run through the SDK's httpx pool instead of the lanes."""
+    rep = _load(rest_url, "rest", [LoadStep(2, 5.0, 1.5)], drain_s=2.0, http_client="httpx")
+    s = rep.steps[0]
+    _adds_up(s)
+    assert rep.config["http_client"] == "httpx" and s["ok"] >= 0.9 * s["offered_frames"], s
+
+
+# ---------------------------------------------------------------------------- SDK fast path
+def _sensors(spec=TINY_SPEC):
+    from sim.load import encode_sensors, synthetic_frames
+    return encode_sensors(synthetic_frames(spec, 1, lidar_points=200)[0])
+
+
+def _header(sid, k):
+    from sim.load import _header
+    return _header(sid, k, 0.1 * k, None, None, 0.0)
+
+
+def _typed(loop, call):
+    """→ (exception type name, code, field, http_status) of what `call()` raises."""
+    from sim.client import VLDriveError
+    try:
+        loop.run_until_complete(call())
+    except VLDriveError as e:
+        return type(e).__name__, e.code, e.field, e.http_status
+    raise AssertionError("no error raised")
+
+
+@pytest.mark.parametrize("transport", ["rest", "grpc"])
+def test_step_fast_gives_the_sdks_results_and_errors(transport, rest_url, grpc_url):
+    """AsyncClient.step_fast (sensors encoded once + a per-frame header, never joined over
+    REST) answers with the SDK's StepResult, and fails with the same typed errors as the
+    SDK's ordinary path (httpx / the gRPC stub): a stale frame index is FAILED_PRECONDITION
+    naming frame_index (HTTP 409), an unknown session NOT_FOUND."""
+    import asyncio
+
+    from sim.client import AsyncClient, FailedPrecondition, NotFound, StepResult
+    url = rest_url if transport == "rest" else grpc_url
+    loop = asyncio.new_event_loop()
+    asyncio.set_event_loop(loop)
+    c = AsyncClient(url, transport, timeout=30.0)
+    try:
+        prefix = _sensors(loop.run_until_complete(c.model_info()).sensor_spec)
+        sid = loop.run_until_complete(c.create_session("Turn left.")).session_id
+        lanes = (0, None) if transport == "rest" else (None,)
+        k = 0
+        for lane in lanes:
+            r = loop.run_until_complete(c.step_fast(sid, (prefix, _header(sid, k)), lane=lane))
+            assert isinstance(r, StepResult) and r.session_id == sid and r.frame_index == k
+            assert r.waypoints.shape == (5, 2) and r.batch_size >= 1 and r.total_ms > 0
+            k += 1
+        # the same message, joined: the ordinary SDK path
+        r = loop.run_until_complete(c.step_raw(sid, prefix + _header(sid, k)))
+        assert r.frame_index == k
+        stale = [_typed(loop, lambda lane=lane: c.step_fast(sid, [prefix, _header(sid, 0)],
+                                                      lane=lane)) for lane in lanes]
+        stale.append(_typed(loop, lambda: c.step_raw(sid, prefix + _header(sid, 0))))
+        want = ("FailedPrecondition", "FAILED_PRECONDITION", "frame_index",
+                409 if transport == "rest" else None)
+        assert stale == [want] * len(stale) and want[0] == FailedPrecondition.__name__
+        missing = [_typed(loop, lambda lane=lane: c.step_fast("nope" * 8, prefix, lane=lane))
+                   for lane in lanes]
+        missing.append(_typed(loop, lambda: c.step_raw("nope" * 8, prefix)))
+        assert len(set(missing)) == 1 and missing[0][:2] == (NotFound.__name__, "NOT_FOUND")
+        loop.run_until_complete(c.close_session(sid))
+    finally:
+        loop.run_until_complete(c.close())
+        loop.close()
+        asyncio.set_event_loop(None)
+
+
+def test_step_fast_lane_transport_errors():
+    """A lane to a port nobody listens on is a TransportError (UNAVAILABLE); a server that
+    accepts the connection and never answers is the client's DeadlineExceeded."""
+    import asyncio
+
+    from sim.client import AsyncClient, DeadlineExceeded, TransportError
+    dead = socket.socket()
+    dead.bind(("127.0.0.1", 0))
+    dead_port = dead.getsockname()[1]
+    dead.close()
+    mute = socket.socket()
+    mute.bind(("127.0.0.1", 0))
+    mute.listen(8)                       # the kernel accepts; nobody reads or answers
+    prefix = _sensors()
+
+    async def go():
+        out = []
+        for port in (dead_port, mute.getsockname()[1]):
+            c = AsyncClient(f"http://127.0.0.1:{port}", "rest", timeout=0.5)
+            try:
+                await c.step_fast("s" * 32, (prefix, _header("s" * 32, 1)), lane=3)
+            except (TransportError, DeadlineExceeded) as e:
+                out.append((type(e), e.code, e.http_status))
+            finally:
+                await c.close()
+        return out
+    try:
+        assert asyncio.run(go()) == [(TransportError, "UNAVAILABLE", None),
+                                     (DeadlineExceeded, "DEADLINE_EXCEEDED", None)]
+    finally:
+        mute.close()
+
+
 # ---------------------------------------------------------------------------- 2: CO test
 def test_latency_includes_schedule_delay(slow_url):
     """A 300 ms server asked 10 times a second per vehicle: latency from the scheduled time
