@@ -1,6 +1,7 @@
 """`vldrive` command line: `serve` (the policy server), `info` (parameter counts on the meta
-device) and `smoke` (timed model steps on synthetic sensors: encoder → CCDP → MEFA → LM →
-heads → PID controller)."""
+device), `smoke` (timed model steps on synthetic sensors: encoder → CCDP → MEFA → LM →
+heads → PID controller), and `collect`, `train`, `eval`, `drive` (closed-loop routes, with the
+expert-controller driver) from their own modules."""
 from __future__ import annotations
 
 import argparse
@@ -141,14 +142,18 @@ def main(argv: list[str] | None = None) -> int:
     # one process owns the machine here: use every core (2 on the dev machines)
     ps.add_argument("--threads", type=int, default=os.cpu_count() or 1)
     ps.add_argument("--instruction", default="Turn left at the next intersection.")
-    # collect / train / eval live in their own modules: each has add_arguments(p) and run(args)
+    # collect / train / eval / drive live in their own modules: each has add_arguments(p) and
+    # run(args)
     commands = {"info": cmd_info, "smoke": cmd_smoke, "serve": cmd_serve}
     for name, module, help_ in (
             ("collect", "apps.data.collect",
              "the simulator's expert drives the scenarios; writes an LMDrive-layout dataset"),
             ("train", "apps.train", "train VLDrive (joint loss) on LMDrive-layout data"),
             ("eval", "apps.evaluate",
-             "closed-loop DS / RC / IS per route-length split vs the expert and a floor")):
+             "closed-loop DS / RC / IS per route-length split vs the expert and a floor"),
+            ("drive", "apps.drive",
+             "drive routes closed-loop and score them (vldrive-sim drive + the "
+             "expert-controller driver)")):
         import importlib
         mod = importlib.import_module(module)
         mod.add_arguments(sub.add_parser(name, help=help_, description=mod.__doc__,

@@ -394,52 +394,29 @@ def _resolve_checkpoint(checkpoint) -> str:
 
 def _drive(client, pairs, driver: str, instructions: str, sensor_spec, max_steps, route_m,
            report_dir: Path | None, progress: bool, tag: str):
-    """Drive every (scenario, seed) with one driver → sim.drive.DriveReport. The loop of
-    sim.drive.run_routes (the same VehicleSim, _drive_model / _drive_expert, per-route extras,
-    BEV PNGs and report.json), kept here because run_routes does not hand back the driven
-    trajectories the junction outcome is read from."""
-    from sim.drive import DriveReport, VehicleSim, _drive_expert, _drive_model, _json_default
+    """Drive every (scenario, seed) with one driver → sim.drive.DriveReport: the simulator's
+    run loop (sim.drive.run_routes), with the junction outcome read off each driven
+    trajectory by its per-route hook, and eval's driver name ("floor" is the model on
+    empty instructions) and progress line."""
+    from sim.drive import run_routes
 
-    if report_dir is not None:
-        report_dir.mkdir(parents=True, exist_ok=True)
-    results = []
-    t_start = time.perf_counter()
-    for name, rs in pairs:
-        t0 = time.perf_counter()
-        sim = VehicleSim(name, rs, sensor_spec, instructions=instructions, route_m=route_m)
-        if driver == "expert":
-            extra = _drive_expert(sim, max_steps, controller=None)
-        else:
-            extra = _drive_model(client, sim, max_steps)
-        res = sim.result()
-        res.extra.update(extra)
-        res.extra["driver"] = driver
-        res.extra["wall_s"] = round(time.perf_counter() - t0, 3)
+    def on_route(sim, res) -> dict:
+        extra = {"driver": driver}
         j = junction_outcome(sim)
         if j is not None:
-            res.extra["junction"] = j
-        if report_dir is not None:
-            from sim.bev import save_route_png
-            png = report_dir / f"{name}_seed{rs}.png"
-            save_route_png(sim, res, png)
-            res.extra["png"] = str(png)
-        sim.env.close()
-        results.append(res)
+            extra["junction"] = j
         if progress:
             jt = f" {j['kind']}={j['taken']}/{j['instructed']}" if j else ""
-            print(f"[eval {tag}] {name} seed={rs} {res.length_m:.0f} m: RC={res.rc:.1f} "
-                  f"IS={res.is_:.3f} DS={res.ds:.1f} {res.reason} steps={res.steps}{jt} "
-                  f"({res.extra['wall_s']:.1f} s)", file=sys.stderr, flush=True)
-    rep = DriveReport(results, driver="expert" if driver == "expert" else "model",
-                      instructions=instructions,
-                      meta={"scenarios": list(dict.fromkeys(n for n, _ in pairs)),
-                            "seeds": sorted({s for _, s in pairs}), "max_steps": max_steps,
-                            "route_m": route_m, "eval_driver": driver,
-                            "wall_s": round(time.perf_counter() - t_start, 3)})
-    if report_dir is not None:
-        (report_dir / "report.json").write_text(json.dumps(rep.to_json(), indent=1,
-                                                           default=_json_default))
-    return rep
+            print(f"[eval {tag}] {sim.scenario} seed={sim.seed} {res.length_m:.0f} m: "
+                  f"RC={res.rc:.1f} IS={res.is_:.3f} DS={res.ds:.1f} {res.reason} "
+                  f"steps={res.steps}{jt} ({res.extra['wall_s']:.1f} s)", file=sys.stderr,
+                  flush=True)
+        return extra
+
+    return run_routes(client, None, driver="expert" if driver == "expert" else "model",
+                      instructions=instructions, report_dir=report_dir, progress=False,
+                      max_steps=max_steps, sensor_spec=sensor_spec, route_m=route_m,
+                      pairs=pairs, on_route=on_route, meta={"eval_driver": driver})
 
 
 def _metrics(rep) -> dict:

@@ -6,6 +6,8 @@
     vldrive-sim drive --url URL [--transport rest|grpc] --scenario NAME[,NAME] --routes N
                       [--seed S] [--driver model|expert] [--instructions normal|empty|misleading]
                       [--report DIR]
+    (`vldrive drive` is the same command with --driver expert-controller too: the expert's
+    waypoints through the model core's controller, which this torch-free package cannot hold)
 
 `--url` is `http://host:port` for REST and `host:port` for gRPC; `--transport` overrides the
 guess (adding or dropping the scheme). The API key defaults to $VLDRIVE_API_KEY.
@@ -119,19 +121,28 @@ def build_parser() -> argparse.ArgumentParser:
                     help="closed mode: threads rendering frames")
     ld.add_argument("--json", action="store_true", help="print the JSON report on stdout")
 
-    dr = sub.add_parser("drive", help="drive routes closed-loop and score them")
+    add_drive_arguments(sub.add_parser("drive", help="drive routes closed-loop and score them"))
+    return ap
+
+
+DRIVER_HELP = {"model": "the server drives", "expert": "the reference driver (no server)",
+               "expert-controller": "the expert's waypoints through the model core's "
+                                    "controller (no server)"}
+
+
+def add_drive_arguments(dr: argparse.ArgumentParser, drivers=("model", "expert")) -> None:
+    """The `drive` command's flags; `vldrive drive` (apps/) adds the drivers that need the
+    model core (expert-controller)."""
     _common(dr)
     dr.add_argument("--scenario", action="append", default=None,
                     help="scenario or group name (repeatable, comma list; default all)")
     dr.add_argument("--routes", type=_positive_int, default=1, help="routes per scenario")
-    dr.add_argument("--driver", choices=("model", "expert"),
-                    default="model", help="model: the server drives; expert: the reference "
-                    "driver (no server needed)")
+    dr.add_argument("--driver", choices=drivers, default="model",
+                    help="; ".join(f"{d}: {DRIVER_HELP[d]}" for d in drivers))
     dr.add_argument("--notices", action="store_true", help="send notices along the routes")
     dr.add_argument("--instructions", choices=("normal", "empty", "misleading"),
                     default="normal")
     dr.add_argument("--max-steps", type=_positive_int, default=None)
-    return ap
 
 
 def _scenarios(values) -> list[str]:
@@ -186,10 +197,19 @@ def cmd_load(a) -> int:
     return rc
 
 
-def cmd_drive(a) -> int:
+def cmd_drive(a, controller_factory=None) -> int:
+    """Run the `drive` command (`controller_factory`: for --driver expert-controller)."""
     from .load import parse_url
 
-    transport, target = parse_url(a.url, a.transport) if a.url else (None, None)
+    if not a.url and a.driver == "model":
+        print("drive: --url is required for --driver model (or $VLDRIVE_SIM_URL)",
+              file=sys.stderr)
+        return 2
+    try:
+        transport, target = parse_url(a.url, a.transport) if a.url else (None, None)
+    except ValueError as e:
+        print(f"drive: {e}", file=sys.stderr)
+        return 2
     from pathlib import Path
 
     from .client import Client
@@ -201,13 +221,14 @@ def cmd_drive(a) -> int:
     except ValueError as e:
         print(f"vldrive-sim drive: {e}", file=sys.stderr)
         return 2
-    client = Client(target, transport=transport, api_key=a.api_key) if a.url else None
+    client = (Client(target, transport=transport, api_key=a.api_key)
+              if a.url and a.driver == "model" else None)
     try:
         rep = run_routes(client, scenarios, a.routes, seed=a.seed, driver=a.driver,
                          instructions=a.instructions,
                          report_dir=Path(a.report) if a.report else None,
                          progress=a.progress is not False, max_steps=a.max_steps,
-                         notices=a.notices)
+                         notices=a.notices, controller_factory=controller_factory)
     finally:
         if client is not None:
             client.close()

@@ -63,8 +63,9 @@ except ImportError:                    # pragma: no cover
         speed: float
         timestamp: float = 0.0
 
-__all__ = ["VehicleSim", "run_routes", "DriveReport", "TickRecord", "control_to_action",
-           "future_waypoints", "SCENARIOS", "THROTTLE_ACCEL", "BRAKE_DECEL", "ACCEL_RANGE"]
+__all__ = ["VehicleSim", "run_routes", "drive_model", "drive_expert", "DriveReport",
+           "TickRecord", "control_to_action", "future_waypoints", "SCENARIOS",
+           "THROTTLE_ACCEL", "BRAKE_DECEL", "ACCEL_RANGE"]
 
 THROTTLE_ACCEL = 4.0      # m/s² per unit throttle
 BRAKE_DECEL = 6.0         # m/s² when brake is set
@@ -455,7 +456,11 @@ class DriveReport:
                 "routes": [r.to_dict() for r in self.results]}
 
 
-def _drive_model(client, sim: VehicleSim, max_steps: int | None) -> dict:
+def drive_model(client, sim: VehicleSim, max_steps: int | None = None) -> dict:
+    """Drive ``sim``'s route to its end with the server behind ``client`` (an SDK ``Client``):
+    one session, one step per tick with the navigator's texts, the answer's controls applied.
+    A server error ends the route (reason ``error``). → per-route extras (session id,
+    end_fired count, the server's mean step times, the error if any)."""
     info = client.create_session(sim.instruction)
     sid = info.session_id
     stats = {"model_ms": [], "total_ms": [], "end_fired": 0, "error": None}
@@ -490,8 +495,12 @@ def _drive_model(client, sim: VehicleSim, max_steps: int | None) -> dict:
     return out
 
 
-def _drive_expert(sim: VehicleSim, max_steps: int | None, controller=None) -> dict:
-    ctl = controller        # anything with .step(waypoints, speed) → steer / throttle / brake
+def drive_expert(sim: VehicleSim, max_steps: int | None = None, controller=None) -> dict:
+    """Drive ``sim``'s route with the simulator's expert; with ``controller`` (anything with
+    ``.step(waypoints, speed)`` → ``.steer`` / ``.throttle`` / ``.brake``, e.g.
+    ``vldrive.control.Controller``) the expert's waypoints go through it instead of the
+    expert's own controls. → per-route extras (none)."""
+    ctl = controller
     while not sim.done:
         if max_steps is not None and sim.step_index >= max_steps:
             sim.stop("max_steps")
@@ -509,10 +518,12 @@ def run_routes(client, scenarios, routes: int = 1, seed: int = 0, driver: str = 
                instructions: str = "normal", report_dir: Path | str | None = None,
                progress: bool = True, max_steps: int | None = None, notices: bool = False,
                sensor_spec: dict | None = None, route_m: float | None = None,
-               controller_factory=None) -> DriveReport:
+               controller_factory=None, *, pairs=None, on_route=None,
+               meta: dict | None = None) -> DriveReport:
     """Drive ``routes`` routes (seeds ``seed``, ``seed+1``, …) of every scenario.
 
-    ``scenarios``: names or group names (list or comma-separated). ``driver``: ``"model"``
+    ``scenarios``: names or group names (list or comma-separated); or ``pairs``, a list of
+    (scenario, route seed) to drive instead, in that order. ``driver``: ``"model"``
     (the server behind ``client``, an SDK ``Client``), ``"expert"`` (no server; ``client`` may
     be None) or ``"expert-controller"`` (the expert's waypoints through LMDrive's controller,
     checking the waypoint frame and the control mapping without a server; the controller comes
@@ -520,12 +531,27 @@ def run_routes(client, scenarios, routes: int = 1, seed: int = 0, driver: str = 
     ``report_dir`` a bird's-eye PNG per route and ``report.json`` are written there.
     ``max_steps`` ends a route after that many ticks (reason ``max_steps``); ``route_m`` cuts
     every route to its first metres (quick smoke runs).
+
+    Hooks for callers that need more per route (``vldrive eval``): ``on_route(sim, result)``
+    runs once a route is driven and scored, before its PNG, with the ``VehicleSim`` still
+    whole (its ``history``, its scenario); a dict it returns is merged into ``result.extra``
+    last. ``meta`` is merged into the report's ``meta``.
     """
     if driver not in ("model", "expert", "expert-controller"):
         raise ValueError(f"driver: must be model, expert or expert-controller, got {driver!r}")
     if driver == "expert-controller" and controller_factory is None:
         raise ValueError("controller_factory: required for driver='expert-controller'")
-    names = expand(scenarios)
+    if pairs is None:
+        names = expand(scenarios)
+        plan = [(n, int(seed) + k) for n in names for k in range(int(routes))]
+        run_meta = {"scenarios": names, "routes": int(routes), "seed": int(seed)}
+    else:
+        plan = [(str(n), int(s)) for n, s in pairs]
+        bad = sorted({n for n, _ in plan if n not in SCENARIOS})
+        if bad:                                 # before anything is driven
+            raise ValueError(f"pairs: unknown scenario(s) {', '.join(bad)}")
+        run_meta = {"scenarios": list(dict.fromkeys(n for n, _ in plan)),
+                    "seeds": sorted({s for _, s in plan})}
     if driver == "model":
         if client is None:
             raise ValueError("client: required for driver='model'")
@@ -536,35 +562,35 @@ def run_routes(client, scenarios, routes: int = 1, seed: int = 0, driver: str = 
         report_dir.mkdir(parents=True, exist_ok=True)
     results = []
     t_start = time.perf_counter()
-    for name in names:
-        for k in range(int(routes)):
-            rs = int(seed) + k
-            t0 = time.perf_counter()
-            sim = VehicleSim(name, rs, sensor_spec, instructions=instructions, notices=notices,
-                             route_m=route_m)
-            if driver == "model":
-                extra = _drive_model(client, sim, max_steps)
-            else:
-                extra = _drive_expert(sim, max_steps, controller_factory()
-                                      if driver == "expert-controller" else None)
-            res = sim.result()
-            res.extra.update(extra)
-            res.extra["driver"] = driver
-            res.extra["wall_s"] = round(time.perf_counter() - t0, 3)
-            if report_dir is not None:
-                from sim.bev import save_route_png
-                png = report_dir / f"{name}_seed{rs}.png"
-                save_route_png(sim, res, png)
-                res.extra["png"] = str(png)
-            results.append(res)
-            if progress:
-                print(f"[sim] {name} seed={rs}: RC={res.rc:.1f} IS={res.is_:.3f} "
-                      f"DS={res.ds:.1f} {res.reason} steps={res.steps} "
-                      f"({res.extra['wall_s']:.1f} s)", file=sys.stderr, flush=True)
+    for name, rs in plan:
+        t0 = time.perf_counter()
+        sim = VehicleSim(name, rs, sensor_spec, instructions=instructions, notices=notices,
+                         route_m=route_m)
+        if driver == "model":
+            extra = drive_model(client, sim, max_steps)
+        else:
+            extra = drive_expert(sim, max_steps, controller_factory()
+                                 if driver == "expert-controller" else None)
+        res = sim.result()
+        res.extra.update(extra)
+        res.extra["driver"] = driver
+        res.extra["wall_s"] = round(time.perf_counter() - t0, 3)
+        if on_route is not None:
+            res.extra.update(on_route(sim, res) or {})
+        if report_dir is not None:
+            from sim.bev import save_route_png
+            png = report_dir / f"{name}_seed{rs}.png"
+            save_route_png(sim, res, png)
+            res.extra["png"] = str(png)
+        sim.env.close()
+        results.append(res)
+        if progress:
+            print(f"[sim] {name} seed={rs}: RC={res.rc:.1f} IS={res.is_:.3f} "
+                  f"DS={res.ds:.1f} {res.reason} steps={res.steps} "
+                  f"({res.extra['wall_s']:.1f} s)", file=sys.stderr, flush=True)
     report = DriveReport(results, driver=driver, instructions=instructions,
-                         meta={"scenarios": names, "routes": int(routes), "seed": int(seed),
-                               "max_steps": max_steps, "notices": bool(notices),
-                               "route_m": route_m,
+                         meta={**run_meta, "max_steps": max_steps, "notices": bool(notices),
+                               "route_m": route_m, **(meta or {}),
                                "wall_s": round(time.perf_counter() - t_start, 3)})
     if report_dir is not None:
         (report_dir / "report.json").write_text(json.dumps(report.to_json(), indent=1,

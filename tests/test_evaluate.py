@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from sim.drive import VehicleSim, _drive_expert
+from sim.drive import VehicleSim, drive_expert
 from sim.scenarios import DEFAULT_ROUTE_M, EXTENDABLE, make_scenario
 from apps import evaluate
 
@@ -76,7 +76,7 @@ def test_long_split_routes_are_long_and_the_expert_completes_one():
     # the expert drives a whole long highway route (≈ 500 ticks at 12 m/s)
     sim = VehicleSim("highway-follow", 100000, None, route_m=sp.route_m)
     assert sim.route.length > 500.0
-    _drive_expert(sim, None, controller=None)
+    drive_expert(sim, None, controller=None)
     r = sim.result()
     assert r.reason == "completed" and r.rc == 100.0 and r.collisions == 0, r.to_dict()
 
@@ -107,7 +107,7 @@ def test_extended_scenarios_keep_the_default_and_loop_the_racetrack():
 
 def _expert_drive(name, seed=100000):
     sim = VehicleSim(name, seed, None)
-    _drive_expert(sim, None, controller=None)
+    drive_expert(sim, None, controller=None)
     assert sim.result().reason == "completed"
     return sim
 
@@ -225,3 +225,52 @@ def test_evaluate_imports_without_torch():
     out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True,
                          timeout=120)
     assert out.returncode == 0, out.stderr
+
+
+# --- vldrive drive: the expert-controller driver ---------------------------------------------
+
+def test_expert_controller_drives_through_the_model_cores_controller():
+    """drive_expert with vldrive.control.Controller: every tick's controls are what a fresh
+    controller makes of the expert's waypoints at that tick's speed (not the expert's own)."""
+    from vldrive.control import Controller
+    sim = VehicleSim("intersection-left", 100000, None)
+    drive_expert(sim, 60, controller=Controller())
+    assert sim.result().reason == "max_steps" and len(sim.history) == 60
+    replay = Controller()
+    for h in sim.history:
+        c = replay.step(h.expert_waypoints, max(h.speed, 0.0))
+        assert (h.steer, h.throttle, h.brake) == (float(np.clip(c.steer, -1, 1)),
+                                                  float(np.clip(c.throttle, 0, 1)), c.brake)
+    own = VehicleSim("intersection-left", 100000, None)
+    drive_expert(own, 60)
+    assert [h.steer for h in own.history] != [h.steer for h in sim.history]
+
+
+def test_cli_drive_expert_controller(tmp_path, capsys):
+    """`vldrive drive --driver expert-controller`: no server, no checkpoint; the routes the
+    run loop drives with the model core's controller, as run_routes does with it."""
+    from vldrive.control import Controller
+
+    from sim.drive import run_routes
+    main = _cli_main()
+    rc = main(["drive", "--driver", "expert-controller", "--scenario", "intersection-left",
+               "--routes", "2", "--seed", "7", "--max-steps", "40", "--no-progress",
+               "--report", str(tmp_path)])
+    out = capsys.readouterr()
+    assert rc == 0, out.err
+    assert "intersection-left" in out.out and "overall" in out.out
+    doc = json.loads((tmp_path / "report.json").read_text())
+    assert doc["driver"] == "expert-controller" and doc["meta"]["seed"] == 7
+    assert [r["driver"] for r in doc["routes"]] == ["expert-controller"] * 2
+    assert [r["seed"] for r in doc["routes"]] == [7, 8]
+    want = run_routes(None, ["intersection-left"], routes=2, seed=7, driver="expert-controller",
+                      max_steps=40, progress=False, controller_factory=Controller)
+    got = [{k: r[k] for k in ("rc", "ds", "steps", "reason")} for r in doc["routes"]]
+    assert got == [{k: r.to_dict()[k] for k in ("rc", "ds", "steps", "reason")}
+                   for r in want.results]
+    # the torch-free vldrive-sim has no such driver; --driver model still needs a server
+    from sim.cli import build_parser
+    with pytest.raises(SystemExit):
+        build_parser().parse_args(["drive", "--driver", "expert-controller"])
+    assert main(["drive", "--driver", "model", "--scenario", "intersection-left"]) == 2
+    assert "--url" in capsys.readouterr().err

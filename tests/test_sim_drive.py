@@ -193,6 +193,32 @@ def test_navigator_misleading_empty_notices_and_labels():
         assert empty.pending_text() == (None, None)
 
 
+def test_run_routes_pairs_and_per_route_hook(tmp_path):
+    """The run loop's hooks (what `vldrive eval` drives through): explicit (scenario, seed)
+    pairs in order, `on_route` seeing the driven VehicleSim before its PNG with its dict
+    merged into the route's extras last, `meta` merged into the report's."""
+    seen = []
+
+    def on_route(sim, res):
+        seen.append((sim.scenario, sim.seed, len(sim.history), res.steps))
+        return {"hook": len(seen), "driver": "renamed"}
+
+    pairs = [("roundabout-exit-1", 5), ("intersection-left", 3)]
+    rep = run_routes(None, None, driver="expert", pairs=pairs, max_steps=6, progress=False,
+                     on_route=on_route, meta={"eval_driver": "x"}, report_dir=tmp_path)
+    assert seen == [("roundabout-exit-1", 5, 6, 6), ("intersection-left", 3, 6, 6)]
+    assert [(r.scenario, r.seed) for r in rep.results] == pairs
+    assert [r.extra["hook"] for r in rep.results] == [1, 2]
+    assert {r.extra["driver"] for r in rep.results} == {"renamed"}
+    assert rep.meta["eval_driver"] == "x" and rep.meta["seeds"] == [3, 5]
+    assert rep.meta["scenarios"] == ["roundabout-exit-1", "intersection-left"]
+    doc = json.loads((tmp_path / "report.json").read_text())
+    assert [r["hook"] for r in doc["routes"]] == [1, 2]
+    assert (tmp_path / "intersection-left_seed3.png").is_file()
+    with pytest.raises(ValueError, match="pairs: unknown scenario.*nowhere"):
+        run_routes(None, None, driver="expert", pairs=[("nowhere", 0)])
+
+
 # --- against the server ----------------------------------------------------------------------
 
 @pytest.fixture(scope="module")
