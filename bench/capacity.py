@@ -3,7 +3,8 @@
 
 For each server configuration this starts `vldrive serve` as its own process (the shipped
 checkpoint unless told otherwise) and drives N vehicles open-loop over gRPC from this one
-light client process (asyncio, one channel, unary `Step`):
+light client process (the SDK's `sim.client.AsyncClient`: asyncio, one channel, unary `Step`
+with pre-serialised bodies; errors counted under the SDK's codes):
 
 * every vehicle's frames are due at fixed times (10 Hz, phases spread over the period);
   latency is measured from each frame's DUE time, not from when it was sent, so a server that
@@ -88,8 +89,7 @@ class Server:
         self.proc: subprocess.Popen | None = None
 
     def start(self, timeout: float = 600.0) -> float:
-        import grpc
-        from grpc_health.v1 import health_pb2, health_pb2_grpc
+        from sim.client import Client
         args = [sys.executable, "-m", "apps.cli", "serve", "--grpc-port", str(self.grpc_port),
                 "--http-port", str(self.http_port), "--log-level", "warning",
                 "--max-sessions", "1024", "--queue-size", "1024", *self.cfg.args]
@@ -98,21 +98,13 @@ class Server:
         t0 = time.monotonic()
         self.proc = subprocess.Popen(args, cwd=ROOT, env=env, stdout=self._log,
                                      stderr=subprocess.STDOUT)
-        ch = grpc.insecure_channel(f"127.0.0.1:{self.grpc_port}")
-        health = health_pb2_grpc.HealthStub(ch)
-        try:
+        with Client(f"127.0.0.1:{self.grpc_port}", "grpc", timeout=1.0) as c:
             while time.monotonic() - t0 < timeout:
                 if self.proc.poll() is not None:
                     raise RuntimeError(f"server {self.cfg.name} exited: {self.tail()}")
-                try:
-                    r = health.Check(health_pb2.HealthCheckRequest(service=""), timeout=1.0)
-                    if r.status == health_pb2.HealthCheckResponse.SERVING:
-                        return time.monotonic() - t0
-                except grpc.RpcError:
-                    pass
+                if c.ready():                  # the health service says SERVING
+                    return time.monotonic() - t0
                 time.sleep(0.25)
-        finally:
-            ch.close()
         raise RuntimeError(f"server {self.cfg.name} not ready after {timeout:.0f} s")
 
     def stop(self) -> None:
@@ -164,25 +156,16 @@ def build_frames(spec: dict, n: int, points: int) -> list[bytes]:
 
 async def run_load(target: str, frames: list[bytes], n_vehicles: int, duration_s: float,
                    warmup_s: float, server_pid: int, instruction: str) -> StepStats:
-    import grpc
-    from wire.v1 import policy_pb2 as pb
-    opts = [("grpc.max_send_message_length", 64 << 20),
-            ("grpc.max_receive_message_length", 64 << 20)]
-    async with grpc.aio.insecure_channel(target, options=opts) as ch:
-        create = ch.unary_unary("/vldrive.v1.Policy/CreateSession",
-                                request_serializer=pb.CreateSessionRequest.SerializeToString,
-                                response_deserializer=pb.Session.FromString)
-        close = ch.unary_unary("/vldrive.v1.Policy/CloseSession",
-                               request_serializer=pb.SessionRef.SerializeToString,
-                               response_deserializer=pb.CloseSessionResponse.FromString)
-        step = ch.unary_unary("/vldrive.v1.Policy/Step")     # raw bytes both ways
-        sids = [(await create(pb.CreateSessionRequest(
-            vehicle_id=f"veh-{i}", instruction=instruction.encode()), timeout=60)).session_id
-            for i in range(n_vehicles)]
+    from sim.client import AsyncClient, Frame, VLDriveError, step_request
+    # the SDK over one gRPC channel; its timeout (5 s) is each request's
+    async with AsyncClient(target, "grpc", timeout=5.0) as client:
+        sids = [(await client.create_session(instruction, vehicle_id=f"veh-{i}")).session_id
+                for i in range(n_vehicles)]
         n_frames = int(round((warmup_s + duration_s) / PERIOD_S))
         # everything the clock must not pay for, built now: one header per (vehicle, frame)
-        heads = [[pb.StepRequest(session_id=sid, frame_index=k, deadline_ms=1000.0)
-                  .SerializeToString() for k in range(n_frames)] for sid in sids]
+        no_sensors = Frame(cameras={}, lidar=None, speed=0.0)
+        heads = [[step_request(sid, k, no_sensors, deadline_ms=1000.0).SerializeToString()
+                  for k in range(n_frames)] for sid in sids]
         st = StepStats(n_vehicles)
         loop = asyncio.get_running_loop()
         t0 = loop.time() + 0.5
@@ -198,20 +181,19 @@ async def run_load(target: str, frames: list[bytes], n_vehicles: int, duration_s
                 counted = t_meas <= due < t_end
                 body = heads[i][k] + frames[(k + i) % len(frames)]
                 try:
-                    raw = await step(body, timeout=5.0)
+                    r = await client.step_msg(body)
                     if t_meas <= loop.time() < t_end:
                         st.completed += 1
-                except grpc.aio.AioRpcError as e:
+                except VLDriveError as e:
                     if counted:
-                        name = e.code().name
-                        st.errors[name] = st.errors.get(name, 0) + 1
+                        st.errors[e.code] = st.errors.get(e.code, 0) + 1
                         st.offered += 1
                     continue
                 if counted:
                     st.offered += 1
                     st.answered += 1
                     st.latencies_ms.append((loop.time() - due) * 1000.0)
-                    st.batches.append(pb.StepResponse.FromString(raw).batch_size)
+                    st.batches.append(r.batch_size)
 
         cpu0_s, cpu0_c, w0 = proc_cpu_s(server_pid), self_cpu_s(), None
 
@@ -228,22 +210,18 @@ async def run_load(target: str, frames: list[bytes], n_vehicles: int, duration_s
         st.window_s = duration_s
         for sid in sids:
             try:
-                await close(pb.SessionRef(session_id=sid), timeout=30)
-            except grpc.aio.AioRpcError:
+                await client.close_session(sid)
+            except VLDriveError:
                 pass
     return st
 
 
 def model_spec(target: str) -> dict:
-    import grpc
-    from wire.v1 import policy_pb2 as pb
-    with grpc.insecure_channel(target) as ch:
-        m = ch.unary_unary("/vldrive.v1.Policy/GetModel",
-                           request_serializer=pb.GetModelRequest.SerializeToString,
-                           response_deserializer=pb.ModelInfo.FromString)(pb.GetModelRequest(),
-                                                                          timeout=30)
+    from sim.client import Client
+    with Client(target, "grpc", timeout=30.0) as c:
+        m = c.model_info()
     return {"preset": m.preset, "dtype": m.dtype, "parameters": m.parameters,
-            "sensor_spec": json.loads(m.sensor_spec_json), "limits": json.loads(m.limits_json)}
+            "sensor_spec": m.sensor_spec, "limits": m.limits}
 
 
 def ramp_server(cfg: ServerConfig, logdir: Path, duration: float, warmup: float, points: int,
