@@ -27,7 +27,7 @@ Writes bench/results/serve.md and bench/results/serve.json.
 from __future__ import annotations
 
 import argparse
-import base64
+import dataclasses
 import datetime
 import json
 import os
@@ -55,7 +55,6 @@ PRESET = "vldrive-small"
 INSTRUCTION = "Turn left at the next intersection."
 N_FRAMES = 8
 LIDAR_POINTS = 20000
-PROTO = "application/x-protobuf"
 
 
 # ------------------------------------------------------------------------------ small helpers
@@ -146,24 +145,6 @@ def frame_input(fr: dict, speed: float = 3.0):
                       lidar=fr["lidar"], speed=speed)
 
 
-def proto_msgs(frames: list[dict], session_id: str):
-    from wire.v1 import policy_pb2 as pb
-    msgs = []
-    for fr in frames:
-        m = pb.StepRequest(session_id=session_id, speed=3.0, lidar=fr["lidar"])
-        for v, b in fr["cameras"].items():
-            m.cameras[v].encoded = b
-        msgs.append(m)
-    return msgs
-
-
-def json_parts(frames: list[dict]) -> list[dict]:
-    """Base64 strings encoded once per frame."""
-    return [{"cameras": {v: {"encoded": base64.b64encode(b).decode()}
-                         for v, b in fr["cameras"].items()},
-             "lidar": base64.b64encode(fr["lidar"]).decode()} for fr in frames]
-
-
 # ------------------------------------------------------------------------------ model-only child
 def model_only(out_path: str, dtypes: list[str], spec_json: str) -> None:
     """Runs in a child process: in-process ceiling, decode and parse costs."""
@@ -200,12 +181,10 @@ def model_only(out_path: str, dtypes: list[str], spec_json: str) -> None:
         "jpeg_side": int(np.mean([len(f["cameras"]["left"]) for f in frames])),
         "lidar": len(frames[0]["lidar"]),
     }
-    msgs = proto_msgs(frames, "x" * 32)
-    jp = json_parts(frames)
-    pbytes = [m.SerializeToString() for m in msgs]
-    jbytes = [json.dumps({"frame_index": i, "timestamp": i * 0.1, "speed": 3.0,
-                          "cameras": jp[i]["cameras"], "lidar": jp[i]["lidar"]}).encode()
-              for i in range(N_FRAMES)]
+    # the bodies the SDK sends (as the serving cells below do)
+    from sim.client import patch_step_json
+    pbytes = _bodies(frames, "x" * 32, "proto")
+    jbytes = [patch_step_json(b, i) for i, b in enumerate(_bodies(frames, "", "json"))]
     res["payload_bytes"]["body_proto"] = int(np.mean([len(b) for b in pbytes]))
     res["payload_bytes"]["body_json"] = int(np.mean([len(b) for b in jbytes]))
 
@@ -282,22 +261,19 @@ class Server:
         self.stop_s = float("nan")
 
     def start(self, timeout: float = 120.0) -> None:
-        import httpx
+        from sim.client import Client
         self._log = open(self.log_path, "wb")
         t0 = time.monotonic()
         self.proc = subprocess.Popen(self.args, cwd=ROOT, stdout=self._log,
                                      stderr=subprocess.STDOUT)
-        with httpx.Client(timeout=2.0) as c:
+        with Client(self.base, timeout=2.0) as c:
             while time.monotonic() - t0 < timeout:
                 if self.proc.poll() is not None:
                     raise RuntimeError(f"server {self.name} exited with {self.proc.returncode}: "
                                        f"{self.log_tail()}")
-                try:
-                    if c.get(self.base + "/readyz").status_code == 200:
-                        self.startup_s = time.monotonic() - t0
-                        return
-                except httpx.HTTPError:
-                    pass
+                if c.ready():                       # GET /readyz is 200
+                    self.startup_s = time.monotonic() - t0
+                    return
                 time.sleep(0.2)
         raise RuntimeError(f"server {self.name} not ready after {timeout:.0f} s")
 
@@ -336,146 +312,112 @@ class Recorder:
                 self.error_samples.append(f"{key}: {detail[:300]}")
 
 
-def rest_session(base: str) -> str:
-    import httpx
-    r = httpx.post(base + "/v1/sessions", json={"instruction": INSTRUCTION}, timeout=60)
-    r.raise_for_status()
-    return r.json()["session_id"]
+def _bodies(frames: list[dict], session_id: str, kind: str) -> list[bytes]:
+    """One step body per frame, built once with the SDK (`encode_step_proto` /
+    `encode_step_json`); each step re-targets it to its frame index (`patch_step_*`)."""
+    from sim.client import Frame, encode_step_json, encode_step_proto
+    fr = [Frame(cameras=dict(f["cameras"]), lidar=f["lidar"], speed=3.0) for f in frames]
+    if kind == "json":
+        return [encode_step_json(0, f) for f in fr]
+    return [encode_step_proto(session_id, 0, f) for f in fr]
 
 
-def client_rest(base, sid, frames_json, frames_pb, proto, stop, rec, max_frames=None):
-    import httpx
-    from wire.v1 import policy_pb2 as pb
-    url = f"{base}/v1/sessions/{sid}/steps"
-    headers = ({"content-type": PROTO, "accept": PROTO} if proto
-               else {"content-type": "application/json"})
+def _step_error(rec: Recorder, e, transport: str) -> None:
+    """Count a failed step under its HTTP status (REST) or its code (gRPC, Drive; REST
+    connection errors under the SDK's class name) and pause a little after a transport
+    error, so that a dead server does not spin the client."""
+    from sim.client import TransportError
+    if e.http_status is not None:
+        rec.err(f"HTTP {e.http_status}", str(e))
+        return
+    rec.err(type(e).__name__ if transport == "rest" and isinstance(e, TransportError)
+            else f"{transport} {e.code}", str(e))
+    time.sleep(0.05)
+
+
+def client_rest(base, sid, frames, proto, stop, rec):
+    from sim.client import JSON, PROTO, Client, VLDriveError, patch_step_json, patch_step_proto
+    bodies = _bodies(frames, sid, "proto" if proto else "json")
+    ctype = PROTO if proto else JSON
     t = 0
-    with httpx.Client(timeout=httpx.Timeout(600.0)) as c:
+    with Client(base, "rest", timeout=600.0, body="proto" if proto else "json",
+                max_connections=1) as c:
         while not stop.is_set():
-            i = t % N_FRAMES
-            if proto:
-                m = frames_pb[i]
-                m.frame_index = t
-                m.timestamp = t * 0.1
-                body = m.SerializeToString()
-            else:
-                fj = frames_json[i]
-                body = json.dumps({"frame_index": t, "timestamp": t * 0.1, "speed": 3.0,
-                                   "cameras": fj["cameras"], "lidar": fj["lidar"]}).encode()
+            body = bodies[t % N_FRAMES]
+            body = patch_step_proto(body, frame_index=t) if proto else patch_step_json(body, t)
             t0 = time.perf_counter()
             try:
-                r = c.post(url, content=body, headers=headers)
-            except httpx.HTTPError as e:
-                rec.err(type(e).__name__, str(e))
-                time.sleep(0.05)
+                r = c.step_raw(sid, body, ctype)
+            except VLDriveError as e:
+                _step_error(rec, e, "rest")
                 t += 1
                 continue
             t1 = time.perf_counter()
             t += 1
-            if r.status_code != 200:
-                rec.err(f"HTTP {r.status_code}", r.text)
-                continue
-            if proto:
-                a = pb.StepResponse()
-                a.ParseFromString(r.content)
-                tm = a.timings
-                rec.ok(t1, (t1 - t0) * 1e3, tm.queue_ms, tm.model_ms, tm.total_ms, a.batch_size)
-            else:
-                a = r.json()
-                tm = a["timings"]
-                rec.ok(t1, (t1 - t0) * 1e3, tm["queue_ms"], tm["model_ms"], tm["total_ms"],
-                       a["batch_size"])
+            rec.ok(t1, (t1 - t0) * 1e3, r.queue_ms, r.model_ms, r.total_ms, r.batch_size)
 
 
-def client_grpc(stub, sid, frames_pb, stop, rec):
-    import grpc
+def client_grpc(client, sid, frames, stop, rec):
+    from sim.client import VLDriveError, patch_step_proto
+    bodies = _bodies(frames, sid, "proto")
     t = 0
     while not stop.is_set():
-        m = frames_pb[t % N_FRAMES]
-        m.frame_index = t
-        m.timestamp = t * 0.1
+        body = patch_step_proto(bodies[t % N_FRAMES], frame_index=t)
         t0 = time.perf_counter()
         try:
-            a = stub.Step(m, timeout=600)
-        except grpc.RpcError as e:
-            rec.err(f"gRPC {e.code().name}", e.details() or "")
+            r = client.step_msg(body)
+        except VLDriveError as e:
+            _step_error(rec, e, "gRPC")
             t += 1
-            time.sleep(0.05)
             continue
         t1 = time.perf_counter()
         t += 1
-        tm = a.timings
-        rec.ok(t1, (t1 - t0) * 1e3, tm.queue_ms, tm.model_ms, tm.total_ms, a.batch_size)
+        rec.ok(t1, (t1 - t0) * 1e3, r.queue_ms, r.model_ms, r.total_ms, r.batch_size)
 
 
-def client_drive(stub, sid, frames_pb, stop, rec):
-    import queue
-
-    import grpc
-    q: queue.Queue = queue.Queue()
-    sent = {}
-
-    def next_req(t):
-        m = frames_pb[t % N_FRAMES]
-        m.frame_index = t
-        m.timestamp = t * 0.1
-        sent["t0"] = time.perf_counter()
-        q.put(m)
-
-    def gen():
-        while True:
-            m = q.get()
-            if m is None:
-                return
-            yield m
-
+def client_drive(client, sid, frames, stop, rec):
+    from sim.client import VLDriveError, patch_step_proto
+    bodies = _bodies(frames, sid, "proto")
     t = 0
-    next_req(t)
-    try:
-        for a in stub.Drive(gen(), timeout=3600):
+    with client.drive(sid) as stream:
+        while not stop.is_set():
+            body = patch_step_proto(bodies[t % N_FRAMES], frame_index=t)
+            t0 = time.perf_counter()
+            try:
+                r = stream.send_msg(body)
+            except VLDriveError as e:
+                t += 1
+                if stream.failed is not None:        # the stream is over
+                    _step_error(rec, e, "gRPC")
+                    return
+                rec.err(f"Drive {e.code}", e.message)   # one frame refused; the stream goes on
+                continue
             t1 = time.perf_counter()
             t += 1
-            if a.HasField("error"):
-                rec.err(f"Drive {a.error.code}", a.error.message)
-            else:
-                tm = a.timings
-                rec.ok(t1, (t1 - sent["t0"]) * 1e3, tm.queue_ms, tm.model_ms, tm.total_ms,
-                       a.batch_size)
-            if stop.is_set():
-                q.put(None)
-                continue
-            next_req(t)
-    except grpc.RpcError as e:
-        rec.err(f"gRPC {e.code().name}", e.details() or "")
+            rec.ok(t1, (t1 - t0) * 1e3, r.queue_ms, r.model_ms, r.total_ms, r.batch_size)
 
 
-def run_cell(srv: Server, transport: str, sessions: int, frames: list[dict], fj: list[dict],
+def run_cell(srv: Server, transport: str, sessions: int, frames: list[dict],
              warmup_s: float, window_s: float) -> dict:
-    import grpc
-    import httpx
+    from sim.client import Client, VLDriveError
 
-    from wire.v1 import policy_pb2_grpc as pb_grpc
-
-    sids = [rest_session(srv.base) for _ in range(sessions)]
+    control = Client(srv.base, timeout=60.0)
+    sids = [control.create_session(INSTRUCTION).session_id for _ in range(sessions)]
     rec = Recorder()
     stop = threading.Event()
-    channel = None
+    shared = None                 # gRPC: one SDK client (one channel) for every thread
     threads = []
     for sid in sids:
-        fpb = proto_msgs(frames, sid)
         if transport in ("rest-json", "rest-proto"):
-            target, args = client_rest, (srv.base, sid, fj, fpb, transport == "rest-proto",
+            target, args = client_rest, (srv.base, sid, frames, transport == "rest-proto",
                                          stop, rec)
         else:
-            if channel is None:
-                channel = grpc.insecure_channel(
-                    f"127.0.0.1:{srv.grpc_port}",
-                    options=[("grpc.max_receive_message_length", 64 << 20),
-                             ("grpc.max_send_message_length", 64 << 20)])
-                grpc.channel_ready_future(channel).result(timeout=30)
-                stub = pb_grpc.PolicyStub(channel)
+            if shared is None:
+                shared = Client(f"127.0.0.1:{srv.grpc_port}", "grpc", timeout=600.0)
+                if not shared.ready():
+                    raise RuntimeError(f"server {srv.name}: gRPC not serving")
             target = client_grpc if transport == "grpc" else client_drive
-            args = (stub, sid, fpb, stop, rec)
+            args = (shared, sid, frames, stop, rec)
         threads.append(threading.Thread(target=target, args=args, daemon=True))
     t_start = time.perf_counter()
     for th in threads:
@@ -493,16 +435,16 @@ def run_cell(srv: Server, transport: str, sessions: int, frames: list[dict], fj:
     drain_s = time.perf_counter() - we
     # session state at the end of the cell, then close
     cached = []
-    with httpx.Client(timeout=30) as c:
+    with control:
         for sid in sids:
             try:
-                d = c.get(f"{srv.base}/v1/sessions/{sid}").json()
-                cached.append((d["frames_seen"], d["cached_frames"]))
-                c.delete(f"{srv.base}/v1/sessions/{sid}")
-            except (httpx.HTTPError, KeyError, ValueError) as e:
+                d = control.get_session(sid)
+                cached.append((d.frames_seen, d.cached_frames))
+                control.close_session(sid)
+            except VLDriveError as e:
                 rec.err("session-close", str(e))
-    if channel is not None:
-        channel.close()
+    if shared is not None:
+        shared.close()
 
     rows = [r for r in rec.rows if ws <= r[0] <= we]
     lat = [r[1] for r in rows]
@@ -670,6 +612,7 @@ def main() -> int:
     import httpx
     import torch  # version only; the client process never runs torch ops
 
+    from sim.client import Client
     from vldrive.config import VLDriveConfig, sensor_spec
 
     T0 = time.perf_counter()
@@ -709,17 +652,17 @@ def main() -> int:
             print(f"[{time.perf_counter() - T0:5.1f}s] server {name}: {' '.join(srv.args[2:])}",
                   flush=True)
             srv.start()
-            info = httpx.get(srv.base + "/v1/model", timeout=10).json()
+            with Client(srv.base, timeout=10.0) as c:
+                info = dataclasses.asdict(c.model_info())
             if model_info is None:
                 model_info = info
                 spec = info["sensor_spec"]
                 frames = make_frames(spec)
-                fj = json_parts(frames)
             print(f"  ready in {srv.startup_s:.1f} s (dtype {info['dtype']}, max_batch "
                   f"{info['limits']['max_batch']})", flush=True)
             for tr in transports:
                 for n in sessions_list:
-                    c = run_cell(srv, tr, n, frames, fj, args.warmup, args.window)
+                    c = run_cell(srv, tr, n, frames, args.warmup, args.window)
                     c.update(config=name, max_batch=mb, max_wait_ms=mw, dtype=dt)
                     cells.append(c)
                     print(f"  {name:8s} {tr:10s} {n:3d} sess: {c['steps_per_s']:6.1f} steps/s  "
@@ -765,9 +708,9 @@ def main() -> int:
           f"{mo['payload_bytes']['body_proto'] / 1e3:.0f} kB, JSON "
           f"{mo['payload_bytes']['body_json'] / 1e3:.0f} kB; {N_FRAMES} pre-built frames cycled",
           f"- per cell: fresh sessions (instruction set), {args.warmup:g} s warm-up, "
-          f"{args.window:g} s window; closed loop, one client thread per session (REST: one "
-          f"httpx.Client each; gRPC: one shared channel); client and server on the same "
-          f"{os.cpu_count()} cores",
+          f"{args.window:g} s window; closed loop, one client thread per session, all through "
+          f"the SDK (REST: one sim.client.Client each; gRPC: one shared Client, one channel); "
+          f"client and server on the same {os.cpu_count()} cores",
           f"- total runtime: {total_s:.0f} s", "",
           "## Serving cells", "", *table(cells), "",
           "steps/s = answers completed in the window ÷ window. Latency = client round trip. "

@@ -887,6 +887,12 @@ class DriveStream:
     def __exit__(self, *exc) -> None:
         self.close()
 
+    @property
+    def failed(self) -> VLDriveError | None:
+        """The error that ended this stream (every later send raises it); None while it is
+        usable, also after a frame the server rejected on its own."""
+        return self._failed
+
 
 # ============================================================================ async client
 class AsyncClient:
@@ -1196,6 +1202,12 @@ class AsyncDriveStream:
 
     async def __aexit__(self, *exc) -> None:
         await self.close()
+
+    @property
+    def failed(self) -> VLDriveError | None:
+        """The error that ended this stream (every later send raises it); None while it is
+        usable, also after a frame the server rejected on its own."""
+        return self._failed
 
 
 # ============================================================================ fast transport
