@@ -335,66 +335,57 @@ def _step_error(rec: Recorder, e, transport: str) -> None:
     time.sleep(0.05)
 
 
-def client_rest(base, sid, frames, proto, stop, rec):
-    from sim.client import JSON, PROTO, Client, VLDriveError, patch_step_json, patch_step_proto
-    bodies = _bodies(frames, sid, "proto" if proto else "json")
-    ctype = PROTO if proto else JSON
-    t = 0
-    with Client(base, "rest", timeout=600.0, body="proto" if proto else "json",
-                max_connections=1) as c:
-        while not stop.is_set():
-            body = bodies[t % N_FRAMES]
-            body = patch_step_proto(body, frame_index=t) if proto else patch_step_json(body, t)
-            t0 = time.perf_counter()
-            try:
-                r = c.step_raw(sid, body, ctype)
-            except VLDriveError as e:
-                _step_error(rec, e, "rest")
-                t += 1
-                continue
-            t1 = time.perf_counter()
-            t += 1
-            rec.ok(t1, (t1 - t0) * 1e3, r.queue_ms, r.model_ms, r.total_ms, r.batch_size)
-
-
-def client_grpc(client, sid, frames, stop, rec):
-    from sim.client import VLDriveError, patch_step_proto
-    bodies = _bodies(frames, sid, "proto")
+def _closed_loop(send, bodies, patch, stop, rec, on_error) -> None:
+    """One session, closed loop until `stop`: frame t's body (`patch(body, t)`), sent with
+    `send` (an SDK call → StepResult), answered, recorded; then frame t + 1. A typed error
+    goes to `on_error`, which returns True when the session cannot go on."""
+    from sim.client import VLDriveError
     t = 0
     while not stop.is_set():
-        body = patch_step_proto(bodies[t % N_FRAMES], frame_index=t)
+        body = patch(bodies[t % N_FRAMES], t)
         t0 = time.perf_counter()
         try:
-            r = client.step_msg(body)
+            r = send(body)
         except VLDriveError as e:
-            _step_error(rec, e, "gRPC")
             t += 1
+            if on_error(e):
+                return
             continue
         t1 = time.perf_counter()
         t += 1
         rec.ok(t1, (t1 - t0) * 1e3, r.queue_ms, r.model_ms, r.total_ms, r.batch_size)
 
 
+def _patch_proto(body: bytes, t: int) -> bytes:
+    from sim.client import patch_step_proto
+    return patch_step_proto(body, frame_index=t)
+
+
+def client_rest(base, sid, frames, proto, stop, rec):
+    from sim.client import JSON, PROTO, Client, patch_step_json
+    kind = "proto" if proto else "json"
+    with Client(base, "rest", timeout=600.0, body=kind, max_connections=1) as c:
+        ctype = PROTO if proto else JSON
+        _closed_loop(lambda b: c.step_raw(sid, b, ctype), _bodies(frames, sid, kind),
+                     _patch_proto if proto else patch_step_json, stop, rec,
+                     lambda e: _step_error(rec, e, "rest"))
+
+
+def client_grpc(client, sid, frames, stop, rec):
+    _closed_loop(client.step_msg, _bodies(frames, sid, "proto"), _patch_proto, stop, rec,
+                 lambda e: _step_error(rec, e, "gRPC"))
+
+
 def client_drive(client, sid, frames, stop, rec):
-    from sim.client import VLDriveError, patch_step_proto
-    bodies = _bodies(frames, sid, "proto")
-    t = 0
     with client.drive(sid) as stream:
-        while not stop.is_set():
-            body = patch_step_proto(bodies[t % N_FRAMES], frame_index=t)
-            t0 = time.perf_counter()
-            try:
-                r = stream.send_msg(body)
-            except VLDriveError as e:
-                t += 1
-                if stream.failed is not None:        # the stream is over
-                    _step_error(rec, e, "gRPC")
-                    return
-                rec.err(f"Drive {e.code}", e.message)   # one frame refused; the stream goes on
-                continue
-            t1 = time.perf_counter()
-            t += 1
-            rec.ok(t1, (t1 - t0) * 1e3, r.queue_ms, r.model_ms, r.total_ms, r.batch_size)
+        def on_error(e) -> bool:
+            if stream.failed is not None:          # the stream is over
+                _step_error(rec, e, "gRPC")
+                return True
+            rec.err(f"Drive {e.code}", e.message)  # one frame refused; the stream goes on
+            return False
+        _closed_loop(stream.send_msg, _bodies(frames, sid, "proto"), _patch_proto, stop, rec,
+                     on_error)
 
 
 def run_cell(srv: Server, transport: str, sessions: int, frames: list[dict],
