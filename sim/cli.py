@@ -115,7 +115,8 @@ def build_parser() -> argparse.ArgumentParser:
     ld.add_argument("--instruction", default="Follow the road and keep your lane.",
                     help="replay: the sessions' instruction")
     ld.add_argument("--http-client", choices=("raw", "httpx"), default="raw",
-                    help="REST: the generator's own keep-alive HTTP/1.1 client (fast) or httpx")
+                    help="REST: the SDK's keep-alive HTTP/1.1 lane per vehicle (fast) or its "
+                         "httpx pool")
     ld.add_argument("--grpc-channels", type=_positive_int, default=1)
     ld.add_argument("--sim-threads", type=_positive_int, default=2,
                     help="closed mode: threads rendering frames")
