@@ -42,9 +42,9 @@ import re
 import threading
 import time
 import weakref
-from urllib.parse import urlsplit
 from dataclasses import dataclass, field as dc_field
 from typing import Any
+from urllib.parse import urlsplit
 
 import grpc
 import httpx
@@ -1077,12 +1077,18 @@ class AsyncClient:
             return await self.step_raw(session_id, b"".join(parts), PROTO)
         try:
             async with asyncio.timeout(self.timeout):
-                resp = await conn.request("POST", f"/v1/sessions/{session_id}/steps", parts,
-                                          PROTO, PROTO)
+                status, headers, data = await conn.request(
+                    "POST", f"/v1/sessions/{session_id}/steps", parts, PROTO, PROTO)
         except TimeoutError:
             raise DeadlineExceeded(f"client: no answer within {self.timeout} s "
                                    f"(lane {lane!r})") from None
-        return _RestCodec.parse(resp, pb.StepResponse, StepResult.from_pb, StepResult.from_json)
+        if status < 400 and headers.get("content-type", "").startswith(PROTO):
+            # the hot path: building an httpx.Response costs ~15x the protobuf parse
+            return StepResult.from_pb(pb.StepResponse.FromString(data))
+        # errors and anything else: the SDK's one parser, as for httpx's answers
+        return _RestCodec.parse(httpx.Response(status, headers=list(headers.items()),
+                                               content=data),
+                                pb.StepResponse, StepResult.from_pb, StepResult.from_json)
 
     def _lane(self, lane) -> "_Http1Conn | None":
         """The keep-alive connection of `lane` (None: no lane, or not plain http)."""
@@ -1213,10 +1219,10 @@ class AsyncDriveStream:
 # ============================================================================ fast transport
 class _Http1Conn:
     """One keep-alive HTTP/1.1 connection over asyncio streams, one request at a time: the
-    lanes of `AsyncClient.step_fast`. Answers come back as `httpx.Response`s so that the SDK's
-    one parser (`_RestCodec.parse`) reads them as it reads httpx's; a connection that cannot
-    be made or breaks is a `TransportError`. A request on a reused connection the server had
-    closed while it was idle (nothing was read) is retried once on a fresh one."""
+    lanes of `AsyncClient.step_fast`. An answer is (status, headers with lower-case names,
+    body); a connection that cannot be made or breaks is a `TransportError`. A request on a
+    reused connection the server had closed while it was idle (nothing was read) is retried
+    once on a fresh one."""
 
     def __init__(self, host: str, port: int, hosthdr: str, prefix: str, headers: dict):
         self.host, self.port, self.prefix = host, port, prefix
@@ -1235,7 +1241,7 @@ class _Http1Conn:
         self.r = self.w = None
 
     async def request(self, method: str, path: str, parts=(), ctype: str | None = None,
-                      accept: str | None = None) -> httpx.Response:
+                      accept: str | None = None) -> tuple[int, dict, bytes]:
         for attempt in (0, 1):
             fresh = self.w is None or self.w.is_closing()
             try:
@@ -1265,12 +1271,11 @@ class _Http1Conn:
                 self.used = True
                 lines = raw.decode("latin-1").split("\r\n")
                 status = int(lines[0].split(" ", 2)[1])
-                hdr = []
+                h = {}
                 for ln in lines[1:]:
                     if ln:
                         k, _, v = ln.partition(":")
-                        hdr.append((k.strip().lower(), v.strip()))
-                h = dict(hdr)
+                        h[k.strip().lower()] = v.strip()
                 if "content-length" in h:
                     data = await self.r.readexactly(int(h["content-length"]))
                 elif "chunked" in h.get("transfer-encoding", "").lower():
@@ -1283,7 +1288,7 @@ class _Http1Conn:
                         chunks.append(await self.r.readexactly(size))
                         await self.r.readexactly(2)
                     data = b"".join(chunks)
-                    hdr = [(k, v) for k, v in hdr if k != "transfer-encoding"]
+                    del h["transfer-encoding"]
                 elif status in (204, 304) or method == "HEAD":
                     data = b""
                 else:
@@ -1291,7 +1296,7 @@ class _Http1Conn:
                     self.close()
                 if h.get("connection", "").lower() == "close":
                     self.close()
-                return httpx.Response(status, headers=hdr, content=data)
+                return status, h, data
             except (ConnectionError, asyncio.IncompleteReadError, OSError) as e:
                 self.close()
                 if isinstance(e, (BrokenPipeError, ConnectionResetError)) and self.used \
