@@ -26,7 +26,9 @@ flight per stream, as the server requires per session); use one stream per vehic
 Replay (pre-serialised frames): `encode_step_proto(...)` / `encode_step_json(...)` build a body
 once; `patch_step_proto(body, session_id, frame_index)` / `patch_step_json(body, frame_index)`
 re-target it cheaply (no re-encoding of the sensors), and `step_raw` / `step_msg` /
-`DriveStream.send_msg` send it.
+`DriveStream.send_msg` send it. `AsyncClient.step_fast(session_id, parts, lane=)` is the
+load generator's path: the body in pieces, over REST on a keep-alive HTTP/1.1 connection per
+lane (vehicle), or gRPC.
 
 No torch anywhere: this module needs numpy, pillow, httpx, grpcio and the generated `wire.v1`
 stubs only.

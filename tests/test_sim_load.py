@@ -264,6 +264,45 @@ def test_step_fast_lane_transport_errors():
         mute.close()
 
 
+def test_step_fast_lane_survives_a_server_closing_it():
+    """A server that answers one request per connection and then closes it (without saying
+    so): the lane's next request, finding the connection closed (or gone before anything
+    was read), goes out on a fresh one; every answer is the SDK's StepResult."""
+    import asyncio
+
+    from sim.client import AsyncClient
+    answer = pb.StepResponse(session_id="s" * 32, frame_index=1, batch_size=2,
+                             timings=pb.Timings(total_ms=1.5))
+    answer.waypoints.add(x=0.5, y=-2.0)
+    body = answer.SerializeToString()
+    conns = []
+
+    async def handle(r, w):
+        conns.append(1)
+        head = await r.readuntil(b"\r\n\r\n")
+        n = int([ln for ln in head.decode().split("\r\n")
+                 if ln.lower().startswith("content-length:")][0].split(":")[1])
+        await r.readexactly(n)
+        w.write(b"HTTP/1.1 200 OK\r\ncontent-type: application/x-protobuf\r\n"
+                b"content-length: %d\r\n\r\n" % len(body) + body)
+        await w.drain()
+        w.close()
+
+    async def go():
+        srv = await asyncio.start_server(handle, "127.0.0.1", 0)
+        port = srv.sockets[0].getsockname()[1]
+        async with AsyncClient(f"http://127.0.0.1:{port}", "rest", timeout=5.0) as c:
+            out = []
+            for k in range(3):
+                await asyncio.sleep(0.05)        # the server's close reaches the client
+                out.append(await c.step_fast("s" * 32, [b"", _header("s" * 32, k)], lane=0))
+        srv.close()
+        return out
+    rs = asyncio.run(go())
+    assert len(conns) == 3 and [r.batch_size for r in rs] == [2, 2, 2]
+    assert rs[0].waypoints.tolist() == [[0.5, -2.0]] and rs[0].total_ms == 1.5
+
+
 # ---------------------------------------------------------------------------- 2: CO test
 def test_latency_includes_schedule_delay(slow_url):
     """A 300 ms server asked 10 times a second per vehicle: latency from the scheduled time
