@@ -212,13 +212,13 @@ _GRPC_OPTIONS = [("grpc.max_send_message_length", 64 << 20),
 def encode_sensors(frame, image_format: str = "jpeg") -> bytes:
     """A serialised StepRequest holding only the sensors (cameras, LiDAR, speed): the SDK's
     `encode_step_proto` without session, frame index or timestamp. Followed by a per-frame
-    header (session id, frame index, timestamp, texts; `_header`) it is a full request:
+    header (session id, frame index, timestamp, texts; `frame_header`) it is a full request:
     protobuf merges concatenated messages."""
     return encode_step_proto("", 0, Frame(frame.cameras, frame.lidar, frame.speed),
                              image_format=image_format)
 
 
-def _header(session_id: str, frame_index: int, timestamp: float, instruction, notice,
+def frame_header(session_id: str, frame_index: int, timestamp: float, instruction, notice,
             deadline_ms: float) -> bytes:
     """The per-frame part of a replayed request (no sensors: a few dozen bytes)."""
     no_sensors = Frame(cameras={}, lidar=None, speed=0.0, timestamp=timestamp)
@@ -515,7 +515,7 @@ class LoadGenerator:
                 veh.text = (None, None)
             else:
                 prefix = frames[(veh.frame_offset + k) % len(frames)]
-            parts = (prefix, _header(veh.sid, idx, idx * period, ins, notice,
+            parts = (prefix, frame_header(veh.sid, idx, idx * period, ins, notice,
                                      cfg.server_deadline_ms))
             st.sent += 1
             self.inflight += 1

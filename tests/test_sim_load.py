@@ -174,8 +174,8 @@ def _sensors(spec=TINY_SPEC):
 
 
 def _header(sid, k):
-    from sim.load import _header
-    return _header(sid, k, 0.1 * k, None, None, 0.0)
+    from sim.load import frame_header
+    return frame_header(sid, k, 0.1 * k, None, None, 0.0)
 
 
 def _typed(loop, call):
