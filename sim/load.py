@@ -219,7 +219,7 @@ def encode_sensors(frame, image_format: str = "jpeg") -> bytes:
 
 
 def frame_header(session_id: str, frame_index: int, timestamp: float, instruction, notice,
-            deadline_ms: float) -> bytes:
+                 deadline_ms: float) -> bytes:
     """The per-frame part of a replayed request (no sensors: a few dozen bytes)."""
     no_sensors = Frame(cameras={}, lidar=None, speed=0.0, timestamp=timestamp)
     return step_request(session_id, frame_index, no_sensors, instruction or None,
