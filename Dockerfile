@@ -1,18 +1,47 @@
 # syntax=docker/dockerfile:1
 #
-# VLDrive policy server, CPU image.
+# VLDrive, CPU images: two targets, each holding exactly what it runs.
 #
-#   docker build -t vldrive:latest .
+#   docker build -t vldrive:latest .                            # the policy server (the default)
+#   docker build --target client -t vldrive-sim:latest .        # the client: vldrive-sim, no torch
 #   docker run --rm -p 8000:8000 -p 50051:50051 -e VLDRIVE_PRESET=vldrive-small vldrive:latest
+#   docker run --rm vldrive-sim:latest load --url http://HOST:8000 --vehicles 8 --rate 10 --duration 60
 #
-# Two stages: `builder` installs torch (CPU wheel), generates the gRPC code and installs the
-# project (non-editable) into /opt/venv; the runtime stage copies only that venv, no source
-# tree and no build caches.
+# Each target has a build stage that copies only its own packages and runs
+# scripts/image-install.sh (torch 2.13.0 CPU + '.[server]', or '.[sim]'; gRPC code generation;
+# non-editable install; pip check; import check) into /opt/venv, and a runtime stage that copies
+# only that venv, no source tree and no build caches. Build stages run that script and nothing
+# else: tests/test_image_sets.py repeats each build stage's COPYs and its script into a fresh
+# virtual environment and runs the entry point, so anything a build needs goes in the script.
 
 ARG PYTHON_IMAGE=python:3.11-slim
 
 # ---------------------------------------------------------------------------------------------
-FROM ${PYTHON_IMAGE} AS builder
+FROM ${PYTHON_IMAGE} AS server-build
+
+ENV PIP_NO_CACHE_DIR=1 \
+    PIP_DISABLE_PIP_VERSION_CHECK=1 \
+    PYTHONDONTWRITEBYTECODE=1
+
+# torch 2.13.0 comes from the CPU index: the PyPI wheel of that version is a CUDA build
+ARG TORCH_INDEX_URL=https://download.pytorch.org/whl/cpu
+
+RUN python -m venv /opt/venv
+ENV PATH=/opt/venv/bin:$PATH
+
+WORKDIR /src
+COPY pyproject.toml README.md ./
+COPY scripts/image-install.sh ./scripts/
+COPY protos ./protos
+COPY wire ./wire
+COPY vldrive ./vldrive
+COPY service ./service
+COPY apps ./apps
+
+RUN scripts/image-install.sh server
+
+# ---------------------------------------------------------------------------------------------
+FROM ${PYTHON_IMAGE} AS client-build
 
 ENV PIP_NO_CACHE_DIR=1 \
     PIP_DISABLE_PIP_VERSION_CHECK=1 \
@@ -21,44 +50,52 @@ ENV PIP_NO_CACHE_DIR=1 \
 RUN python -m venv /opt/venv
 ENV PATH=/opt/venv/bin:$PATH
 
-# torch first, exactly 2.13.0, from the CPU index: the PyPI wheel of the same version is a
-# CUDA build (several GB of libraries this image never uses). The project's own requirement
-# (torch>=2.13,<2.14) is then already satisfied and pip leaves it alone.
-RUN pip install --upgrade pip \
- && pip install torch==2.13.0 --index-url https://download.pytorch.org/whl/cpu
-
 WORKDIR /src
 COPY pyproject.toml README.md ./
+COPY scripts/image-install.sh ./scripts/
 COPY protos ./protos
-COPY vldrive ./vldrive
-COPY service ./service
+COPY wire ./wire
+COPY sim ./sim
 
-# 1. The project's runtime dependencies as pyproject.toml declares them (no test extras).
-RUN pip install .
-
-# 2. Generate the gRPC code from the repository root: it writes vldrive/v1/policy_pb2.py and
-#    policy_pb2_grpc.py. protoc comes from grpcio-tools, which pyproject.toml declares (so step 1
-#    installed it, resolved together with grpcio and protobuf); should it ever be dropped from
-#    the dependencies, the release matching the installed grpcio is installed here instead.
-RUN if ! python -c "import grpc_tools" 2>/dev/null; then \
-        pip install "grpcio-tools==$(python -c 'import grpc; print(grpc.__version__)')"; \
-    fi \
- && python -m grpc_tools.protoc -I protos --python_out=. --grpc_python_out=. \
-        protos/vldrive/v1/policy.proto \
- && test -f vldrive/v1/policy_pb2.py && test -f vldrive/v1/policy_pb2_grpc.py \
- && test -f vldrive/v1/__init__.py
-
-# 3. Re-install the project itself (non-editable, now with the generated code), check that the
-#    environment is consistent and that what the entry point needs imports from the installed
-#    packages (from /, so the source tree in /src is not on sys.path).
-RUN pip install --no-deps --force-reinstall . \
- && pip check \
- && cd / \
- && python -c "import apps.cli, wire.v1.policy_pb2, wire.v1.policy_pb2_grpc, service.server" \
- && find /opt/venv -name '__pycache__' -type d -prune -exec rm -rf {} +
+RUN scripts/image-install.sh client
 
 # ---------------------------------------------------------------------------------------------
-FROM ${PYTHON_IMAGE} AS runtime
+# The client: `vldrive-sim` (load generator, closed-loop driver), what the compose file's
+# `loadtest` profile runs against the server.
+FROM ${PYTHON_IMAGE} AS client
+
+LABEL org.opencontainers.image.title="vldrive-sim" \
+      org.opencontainers.image.description="VLDrive client side: load generator and closed-loop simulator (no torch)"
+
+# One thread for numpy's BLAS: the client shares the host with the server it loads.
+# MPLCONFIGDIR: matplotlib's cache dir (the report's plots), writable by the non-root user.
+ENV PATH=/opt/venv/bin:$PATH \
+    PYTHONUNBUFFERED=1 \
+    PYTHONDONTWRITEBYTECODE=1 \
+    OMP_NUM_THREADS=1 \
+    OPENBLAS_NUM_THREADS=1 \
+    MPLCONFIGDIR=/tmp
+
+COPY --from=client-build /opt/venv /opt/venv
+
+# Unprivileged user with a fixed uid (10001) so volume permissions are predictable.
+# /reports is where `vldrive-sim load --report /reports` writes; a fresh named volume mounted
+# there inherits this ownership.
+RUN groupadd --system --gid 10001 vldrive \
+ && useradd --system --uid 10001 --gid 10001 --home-dir /home/vldrive --create-home \
+        --shell /usr/sbin/nologin vldrive \
+ && mkdir -p /reports \
+ && chown 10001:10001 /reports
+
+WORKDIR /home/vldrive
+USER 10001:10001
+
+ENTRYPOINT ["vldrive-sim"]
+CMD ["--help"]
+
+# ---------------------------------------------------------------------------------------------
+# The policy server. Last, so that a plain `docker build .` builds it.
+FROM ${PYTHON_IMAGE} AS server
 
 LABEL org.opencontainers.image.title="vldrive" \
       org.opencontainers.image.description="VLDrive policy server (REST + gRPC), CPU build"
@@ -80,19 +117,18 @@ ENV PATH=/opt/venv/bin:$PATH \
     VLDRIVE_THREADS=1 \
     VLDRIVE_DEFAULT_CHECKPOINT=/opt/vldrive/checkpoints/vldrive-mini
 
-COPY --from=builder /opt/venv /opt/venv
+COPY --from=server-build /opt/venv /opt/venv
 # the shipped default model (`make model` output, committed): what `vldrive serve` loads when
 # no checkpoint is named
 COPY checkpoints/vldrive-mini /opt/vldrive/checkpoints/vldrive-mini
 
-# Unprivileged user with a fixed uid (10001) so volume permissions are predictable.
-# /reports is where `vldrive-sim load --report /reports` writes; a fresh named volume mounted
-# there inherits this ownership.
+# Unprivileged user with a fixed uid (10001) so volume permissions are predictable;
+# /checkpoints is where a mounted volume of further checkpoints goes (docker-compose.yml).
 RUN groupadd --system --gid 10001 vldrive \
  && useradd --system --uid 10001 --gid 10001 --home-dir /home/vldrive --create-home \
         --shell /usr/sbin/nologin vldrive \
- && mkdir -p /reports /checkpoints \
- && chown 10001:10001 /reports /checkpoints
+ && mkdir -p /checkpoints \
+ && chown 10001:10001 /checkpoints
 
 WORKDIR /home/vldrive
 USER 10001:10001

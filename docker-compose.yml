@@ -2,6 +2,7 @@
 #
 #   docker compose up                         # the server only (REST :8000, gRPC :50051)
 #   docker compose --profile loadtest up      # server + a load-test run against it
+#   docker compose --profile loadtest build   # both images (Dockerfile targets server, client)
 #   docker compose --profile loadtest up --abort-on-container-exit --exit-code-from loadtest
 #                                             # the same, stopping when the load test ends
 #   docker-compose ... (v1.28+) works the same
@@ -17,7 +18,9 @@
 
 services:
   server:
-    build: .
+    build:
+      context: .
+      target: server                # torch (CPU) + model core + service: the `vldrive` command
     image: ${VLDRIVE_IMAGE:-vldrive:latest}
     init: true                      # tiny init as PID 1: forwards SIGTERM, reaps children
     ports:
@@ -56,10 +59,11 @@ services:
 
   loadtest:
     profiles: ["loadtest"]
-    build: .                        # same image as the server (same tag; the build is cached)
-    image: ${VLDRIVE_IMAGE:-vldrive:latest}
+    build:
+      context: .
+      target: client                # sim + wire, no torch; its entry point is `vldrive-sim`
+    image: ${VLDRIVE_SIM_IMAGE:-vldrive-sim:latest}
     init: true
-    entrypoint: ["vldrive-sim"]
     command:
       - load
       # REST: http://server:8000; gRPC: VLDRIVE_SIM_URL=server:50051 VLDRIVE_SIM_TRANSPORT=grpc
@@ -80,7 +84,6 @@ services:
       VLDRIVE_THREADS: 1            # shares the cores with the server: one thread
       MPLCONFIGDIR: /tmp            # matplotlib's cache dir, writable by the non-root user
       OMP_NUM_THREADS: 1
-      MKL_NUM_THREADS: 1
     depends_on:
       server:
         condition: service_healthy

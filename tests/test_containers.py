@@ -4,91 +4,40 @@ No Docker engine is needed. The files are parsed and checked for what the deploy
 (CPU torch pin, non-root user, health check on /readyz, the server command, ports, the
 load-test profile); `docker-compose config` validates the compose file where that binary is
 installed; and the image's entry command is started from this checkout's environment to show
-that it really serves, becomes ready, and exits 0 on SIGTERM.
+that it really serves, becomes ready, and exits 0 on SIGTERM. tests/test_image_sets.py installs
+each image's package set the way the Dockerfile does and runs the entry points from there.
 """
 from __future__ import annotations
 
-import json
 import os
 import re
 import shlex
 import shutil
-import signal
-import socket
 import subprocess
 import sys
 import threading
-import time
-import urllib.error
-import urllib.request
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from pathlib import Path
 
 import pytest
 import yaml
 
-REPO = Path(__file__).resolve().parents[1]
-DOCKERFILE = REPO / "Dockerfile"
+from container_helpers import (
+    DOCKERFILE, DOCKERIGNORE, INSTALL_SCRIPT, REPO, copy_args, exec_form, free_port,
+    ignored, dockerignore_patterns, image_command, image_env, instructions, last,
+    serve_then_sigterm, stage_args, stage_name, stage_named, stages, two_ports,
+)
+
 COMPOSE = REPO / "docker-compose.yml"
-DOCKERIGNORE = REPO / ".dockerignore"
 
 SERVE_CMD = ["vldrive", "serve", "--host", "0.0.0.0", "--http-port", "8000", "--grpc-port", "50051"]
 CPU_INDEX = "https://download.pytorch.org/whl/cpu"
+# the Dockerfile's stages: a build stage per image, then the runtime stages; the server last,
+# so that a plain `docker build .` builds it
+BUILD_STAGES = {"server": "server-build", "client": "client-build"}
 # environment variables a container may set that are not the server's own settings
 THREAD_VARS = {"OMP_NUM_THREADS", "MKL_NUM_THREADS"}
 OTHER_ALLOWED_ENV = {"MPLCONFIGDIR"}   # matplotlib cache dir for the non-root user
-
-
-# --- Dockerfile parsing ---------------------------------------------------------------------
-
-def _instructions(text: str) -> list[tuple[str, str]]:
-    """(INSTRUCTION, arguments) per logical line: comments dropped, continuations joined."""
-    out: list[tuple[str, str]] = []
-    buf = ""
-    for raw in text.splitlines():
-        line = raw.strip()
-        if not buf and (not line or line.startswith("#")):
-            continue
-        if buf and line.startswith("#"):        # comment lines inside a continuation
-            continue
-        if line.endswith("\\"):
-            buf += line[:-1] + " "
-            continue
-        buf += line
-        if buf.strip():
-            word, _, rest = buf.strip().partition(" ")
-            out.append((word.upper(), rest.strip()))
-        buf = ""
-    if buf.strip():
-        word, _, rest = buf.strip().partition(" ")
-        out.append((word.upper(), rest.strip()))
-    return out
-
-
-def _stages(text: str) -> list[list[tuple[str, str]]]:
-    """Instructions grouped by build stage; global ARGs before the first FROM are stage 0's."""
-    stages: list[list[tuple[str, str]]] = [[]]
-    for ins in _instructions(text):
-        if ins[0] == "FROM" and stages[-1] and any(i[0] == "FROM" for i in stages[-1]):
-            stages.append([])
-        stages[-1].append(ins)
-    return stages
-
-
-def _exec_form(args: str) -> list[str]:
-    try:
-        v = json.loads(args)
-    except json.JSONDecodeError:
-        pytest.fail(f"not exec (JSON array) form: {args!r}")
-    assert isinstance(v, list) and all(isinstance(x, str) for x in v), args
-    return v
-
-
-def _env_pairs(args: str) -> dict[str, str]:
-    toks = shlex.split(args)
-    if len(toks) >= 2 and "=" not in toks[0]:          # legacy `ENV KEY value`
-        return {toks[0]: " ".join(toks[1:])}
-    return dict(t.split("=", 1) for t in toks)
 
 
 @pytest.fixture(scope="module")
@@ -99,35 +48,42 @@ def dockerfile() -> str:
 
 @pytest.fixture(scope="module")
 def final_stage(dockerfile) -> list[tuple[str, str]]:
-    return _stages(dockerfile)[-1]
+    return stages(dockerfile)[-1]
 
 
-def _last(stage, word: str) -> str | None:
-    vals = [a for w, a in stage if w == word]
-    return vals[-1] if vals else None
+@pytest.fixture(scope="module")
+def client_stage(dockerfile) -> list[tuple[str, str]]:
+    return stage_named(dockerfile, "client")
 
 
-def _image_command(final_stage) -> list[str]:
-    entry = _last(final_stage, "ENTRYPOINT")
-    cmd = _last(final_stage, "CMD")
-    assert entry is not None and cmd is not None, "final stage needs ENTRYPOINT and CMD"
-    return _exec_form(entry) + _exec_form(cmd)
+@pytest.fixture(scope="module")
+def install_script() -> str:
+    path = REPO / INSTALL_SCRIPT
+    assert path.is_file(), f"{INSTALL_SCRIPT} missing"
+    return path.read_text()
 
 
-def _image_env(final_stage) -> dict[str, str]:
-    env: dict[str, str] = {}
-    for w, a in final_stage:
-        if w == "ENV":
-            env.update(_env_pairs(a))
-    return env
+def _script_commands(script: str) -> list[str]:
+    """The script's commands, one per logical line, comments dropped."""
+    out, buf = [], ""
+    for raw in script.splitlines():
+        line = raw.strip()
+        if not buf and (not line or line.startswith("#")):
+            continue
+        if line.endswith("\\"):
+            buf += line[:-1] + " "
+            continue
+        out.append(buf + line)
+        buf = ""
+    return out
 
 
 def _healthcheck_cmd(final_stage) -> list[str]:
-    hc = _last(final_stage, "HEALTHCHECK")
+    hc = last(final_stage, "HEALTHCHECK")
     assert hc is not None, "final stage has no HEALTHCHECK"
     m = re.search(r"\bCMD\s+(\[.*\])\s*$", hc)
     assert m, f"HEALTHCHECK should use the exec form CMD [...]: {hc!r}"
-    return _exec_form(m.group(1))
+    return exec_form(m.group(1))
 
 
 def _user_is_root(user: str) -> bool:
@@ -139,11 +95,11 @@ def _user_is_root(user: str) -> bool:
 
 def test_dockerfile_base_image_is_python_311_slim(dockerfile):
     args = {}
-    for w, a in _instructions(dockerfile):
+    for w, a in instructions(dockerfile):
         if w == "ARG" and "=" in a:
             k, v = a.split("=", 1)
             args[k.strip()] = v.strip().strip('"')
-    froms = [a for w, a in _instructions(dockerfile) if w == "FROM"]
+    froms = [a for w, a in instructions(dockerfile) if w == "FROM"]
     assert froms
     for f in froms:
         image = f.split()[0]
@@ -151,33 +107,84 @@ def test_dockerfile_base_image_is_python_311_slim(dockerfile):
         assert image == "python:3.11-slim", f"FROM {f!r} resolves to {image!r}"
 
 
-def test_dockerfile_torch_is_2_13_0_from_the_cpu_index(dockerfile):
-    runs = [a for w, a in _instructions(dockerfile) if w == "RUN"]
-    torch_installs = [cmd for r in runs for cmd in re.split(r"&&|;", r)
-                      if "pip" in cmd and "install" in cmd and re.search(r"\btorch\b", cmd)]
-    assert torch_installs, "no `pip install torch...` in any RUN"
+def _torch_installs(commands: list[str]) -> list[str]:
+    return [cmd for c in commands for cmd in re.split(r"&&|;", c)
+            if "pip" in cmd and "install" in cmd and re.search(r"\btorch\b", cmd)]
+
+
+def test_dockerfile_torch_is_2_13_0_from_the_cpu_index(dockerfile, install_script):
+    """torch is installed once, by the server build stage's script, pinned to 2.13.0 and taken
+    from the index the stage's TORCH_INDEX_URL names, whose default is the CPU index."""
+    runs = [a for w, a in instructions(dockerfile) if w == "RUN"]
+    script = _script_commands(install_script)
+    torch_installs = _torch_installs(runs) + _torch_installs(script)
+    assert torch_installs, f"no `pip install torch...` in any RUN or in {INSTALL_SCRIPT}"
+    server_build = stage_named(dockerfile, BUILD_STAGES["server"])
     for cmd in torch_installs:
         toks = shlex.split(cmd)
         specs = [t for t in toks if re.match(r"^torch\b", t)]
         assert specs == ["torch==2.13.0"], f"torch must be pinned exactly: {cmd.strip()!r}"
-        assert f"--index-url={CPU_INDEX}" in toks or (
-            "--index-url" in toks and toks[toks.index("--index-url") + 1] == CPU_INDEX), \
-            f"torch must come from the CPU index {CPU_INDEX}: {cmd.strip()!r}"
+        if "${TORCH_INDEX_URL:+--index-url" in cmd:      # the script: the stage's ARG decides
+            assert stage_args(server_build).get("TORCH_INDEX_URL") == CPU_INDEX, \
+                f"{BUILD_STAGES['server']} must set ARG TORCH_INDEX_URL={CPU_INDEX}"
+        else:
+            assert f"--index-url={CPU_INDEX}" in toks or (
+                "--index-url" in toks and toks[toks.index("--index-url") + 1] == CPU_INDEX), \
+                f"torch must come from the CPU index {CPU_INDEX}: {cmd.strip()!r}"
+    # the client's stage gets no torch index: its script branch installs no torch
+    assert "TORCH_INDEX_URL" not in stage_args(stage_named(dockerfile, BUILD_STAGES["client"]))
     # and nothing installs the project in editable mode or with its test extras
-    for r in runs:
+    for r in runs + script:
         assert not re.search(r"pip install[^&;]*\s-e\s", r), r
-        assert "[test]" not in r, r
+        assert "[test]" not in r and "[train]" not in r, r
 
 
-def test_dockerfile_generates_grpc_code_at_build(dockerfile):
-    runs = " ".join(a for w, a in _instructions(dockerfile) if w == "RUN")
-    runs = re.sub(r"\s+", " ", runs)
-    assert ("python -m grpc_tools.protoc -I protos --python_out=. --grpc_python_out=. "
-            "protos/vldrive/v1/policy.proto") in runs
+def test_dockerfile_generates_grpc_code_at_build(dockerfile, install_script):
+    """Each build stage runs the install script, which generates wire/v1/policy_pb2*.py with
+    wire.v1.generate() (protoc into the torch-free wire package) before the non-editable
+    install; tests/test_image_sets.py shows the generated modules importing from the result."""
+    script = _script_commands(install_script)
+    gen = [i for i, c in enumerate(script)
+           if re.fullmatch(r"python -c ['\"]from wire\.v1 import generate; generate\(\)['\"]", c)]
+    assert gen, f"{INSTALL_SCRIPT} must run `python -c 'from wire.v1 import generate; generate()'`"
+    for name in ("policy_pb2.py", "policy_pb2_grpc.py"):
+        assert f"test -f wire/v1/{name}" in script, f"{INSTALL_SCRIPT} should check {name}"
+    reinstall = [i for i, c in enumerate(script)
+                 if re.search(r"pip install --no-deps --force-reinstall \.$", c)]
+    assert reinstall and reinstall[-1] > gen[0], "the project is re-installed after generation"
+    for role, name in BUILD_STAGES.items():
+        runs = [a for w, a in stage_named(dockerfile, name) if w == "RUN"]
+        assert f"{INSTALL_SCRIPT} {role}" in runs, f"stage {name}: RUN {INSTALL_SCRIPT} {role}"
+        copies = [copy_args(a) for w, a in stage_named(dockerfile, name) if w == "COPY"]
+        assert any("protos" in srcs for _, srcs, _ in copies), f"stage {name} copies protos/"
+
+
+def test_dockerfile_targets_server_last_and_client(dockerfile, final_stage, client_stage):
+    names = [stage_name(s) for s in stages(dockerfile) if any(w == "FROM" for w, _ in s)]
+    assert set(names) >= {"server-build", "client-build", "client", "server"}, names
+    assert stage_name(final_stage) == "server", "a plain `docker build .` must give the server"
+    # each runtime stage copies only its own build stage's venv, nothing else from a build
+    for stage, build in ((final_stage, "server-build"), (client_stage, "client-build")):
+        froms = [copy_args(a) for w, a in stage if w == "COPY"]
+        froms = [(f["from"], srcs, dest) for f, srcs, dest in froms if "from" in f]
+        assert froms == [(build, ["/opt/venv"], "/opt/venv")], froms
+        assert image_env(stage)["PATH"].startswith("/opt/venv/bin:")
+
+
+def test_dockerfile_client_runs_vldrive_sim_as_non_root(client_stage):
+    assert exec_form(last(client_stage, "ENTRYPOINT")) == ["vldrive-sim"]
+    user = last(client_stage, "USER")
+    assert user is not None and not _user_is_root(user) and user.split(":", 1)[0] == "10001"
+    # where the compose file's loadtest writes its report, owned by that user
+    run = " ".join(a for w, a in client_stage if w == "RUN")
+    assert "/reports" in run and "chown 10001:10001 /reports" in run
+    assert image_env(client_stage)["MPLCONFIGDIR"] == "/tmp"
+    assert not any(k.startswith("VLDRIVE_") for k in image_env(client_stage)), \
+        "server settings have no place in the client image"
 
 
 def test_dockerfile_runs_as_non_root_uid_10001(final_stage):
-    user = _last(final_stage, "USER")
+    user = last(final_stage, "USER")
     assert user is not None, "final stage has no USER: the server would run as root"
     assert not _user_is_root(user), f"USER {user!r} is root"
     assert user.split(":", 1)[0] == "10001"
@@ -199,26 +206,35 @@ def test_dockerfile_healthcheck_targets_readyz_without_curl(final_stage):
 
 
 def test_dockerfile_entry_command_is_the_server(final_stage):
-    assert _image_command(final_stage) == SERVE_CMD
-    assert _last(final_stage, "STOPSIGNAL") == "SIGTERM"
+    assert image_command(final_stage) == SERVE_CMD
+    assert last(final_stage, "STOPSIGNAL") == "SIGTERM"
 
 
 def test_dockerfile_sets_threads_deliberately(final_stage):
-    env = _image_env(final_stage)
+    env = image_env(final_stage)
     assert int(env["OMP_NUM_THREADS"]) >= 1
     assert int(env["VLDRIVE_THREADS"]) >= 1
     assert env["OMP_NUM_THREADS"] == env["VLDRIVE_THREADS"]
 
 
-def test_dockerignore_keeps_local_state_out():
+def test_dockerignore_keeps_local_state_out(dockerfile):
     assert DOCKERIGNORE.is_file()
     entries = {ln.strip().rstrip("/") for ln in DOCKERIGNORE.read_text().splitlines()
                if ln.strip() and not ln.lstrip().startswith("#")}
-    for must in (".venv", ".git", "runs", ".pytest_cache", "**/__pycache__"):
+    for must in (".venv", ".git", "runs", ".pytest_cache", "**/__pycache__", ".cache"):
         assert must in entries, f".dockerignore should exclude {must}"
-    # what the image is built from must not be excluded
-    for needed in ("pyproject.toml", "README.md", "protos", "vldrive", "service"):
-        assert needed not in entries
+    # what any image is built from must not be excluded (every COPY source from the context)
+    patterns = dockerignore_patterns()
+    sources = {src for w, a in instructions(dockerfile) if w == "COPY"
+               for flags, srcs, _ in [copy_args(a)] if "from" not in flags for src in srcs}
+    assert {"pyproject.toml", "README.md", "protos", "wire", "vldrive", "service", "apps",
+            "sim", INSTALL_SCRIPT} <= sources, sources
+    for needed in sources:
+        assert not ignored(needed.strip("/"), patterns), f"{needed} is .dockerignore'd"
+    # nor a stale local copy of the generated gRPC code
+    for generated in ("wire/v1/policy_pb2.py", "wire/v1/policy_pb2_grpc.py", "wire/v1/policy_pb2.pyi"):
+        assert ignored(generated, patterns), f".dockerignore should exclude {generated}"
+    assert not ignored("wire/v1/__init__.py", patterns)
 
 
 # --- the health-check command itself ----------------------------------------------------------
@@ -255,7 +271,7 @@ def test_healthcheck_command_passes_on_200_and_fails_otherwise(final_stage):
             srv.shutdown()
             srv.server_close()
         assert (rc == 0) is healthy, f"/readyz {status}: health check exit {rc}"
-    assert _run_healthcheck(cmd, _free_port()) != 0, "nothing listening must be unhealthy"
+    assert _run_healthcheck(cmd, free_port()) != 0, "nothing listening must be unhealthy"
 
 
 # --- docker-compose.yml -----------------------------------------------------------------------
@@ -293,7 +309,9 @@ def test_compose_services_and_default_profile(compose):
 
 def test_compose_server(compose, final_stage):
     server = compose["services"]["server"]
-    assert server["build"] in (".", {"context": "."})
+    # the Dockerfile's server target, which is also its last stage (a plain build gives it)
+    assert server["build"] in (".", {"context": "."}, {"context": ".", "target": "server"})
+    assert stage_name(final_stage) == "server"
     assert {("8000", "8000"), ("50051", "50051")} <= _ports(server)
     assert server["restart"] == "unless-stopped"
     assert server["stop_grace_period"] == "30s"
@@ -319,11 +337,15 @@ def test_compose_env_uses_vldrive_prefix_with_defaults(compose):
         assert key in server_env
 
 
-def test_compose_loadtest(compose):
+def test_compose_loadtest(compose, client_stage):
     svc = compose["services"]["loadtest"]
     server = compose["services"]["server"]
-    assert svc["image"] == server["image"], "loadtest runs the server's image"
-    assert svc["entrypoint"] in (["vldrive-sim"], "vldrive-sim")
+    # the client image (sim + wire, no torch), not the server's: its own target and tag
+    assert svc["build"] == {"context": ".", "target": stage_name(client_stage)}
+    assert svc["image"] != server["image"], "loadtest must not reuse the server's image tag"
+    assert re.fullmatch(r"\$\{VLDRIVE_\w+:-[^}]+\}", svc["image"]), svc["image"]
+    entry = svc.get("entrypoint", exec_form(last(client_stage, "ENTRYPOINT")))
+    assert entry in (["vldrive-sim"], "vldrive-sim")
     cmd = svc["command"]
     cmd = shlex.split(cmd) if isinstance(cmd, str) else [str(c) for c in cmd]
     assert cmd[0] == "load"
@@ -354,15 +376,12 @@ def test_docker_compose_config_accepts_the_file():
     assert _env(server)["VLDRIVE_PRESET"] == "vldrive-mini"
     assert cfg["services"]["loadtest"]["depends_on"]["server"]["condition"] == "service_healthy"
     assert cfg["services"]["loadtest"]["profiles"] == ["loadtest"]
+    assert cfg["services"]["loadtest"]["build"]["target"] == "client"
+    assert server["build"].get("target", "server") == "server"
+    assert cfg["services"]["loadtest"]["image"] != server["image"]
 
 
 # --- the image's entry command, outside Docker ------------------------------------------------
-
-def _free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
 
 def _local_argv(image_cmd: list[str], http_port: int, grpc_port: int,
                 workdir: Path) -> tuple[list[str], Path]:
@@ -382,54 +401,9 @@ def _local_argv(image_cmd: list[str], http_port: int, grpc_port: int,
 
 
 def test_image_entry_command_serves_and_drains_on_sigterm(final_stage, tmp_path):
-    http_port, grpc_port = _free_port(), _free_port()
-    while grpc_port == http_port:
-        grpc_port = _free_port()
-    argv, cwd = _local_argv(_image_command(final_stage), http_port, grpc_port, tmp_path)
+    http_port, grpc_port = two_ports()
+    argv, cwd = _local_argv(image_command(final_stage), http_port, grpc_port, tmp_path)
     env = {k: v for k, v in os.environ.items() if not k.startswith("VLDRIVE_")}
-    env.update({k: v for k, v in _image_env(final_stage).items() if k != "PATH"})
+    env.update({k: v for k, v in image_env(final_stage).items() if k != "PATH"})
     env["VLDRIVE_PRESET"] = "vldrive-tiny"
-    log = tmp_path / "server.log"
-
-    def output() -> str:
-        return log.read_text(errors="replace")[-4000:]
-
-    with open(log, "wb") as logf:
-        proc = subprocess.Popen(argv, cwd=cwd, env=env, stdout=logf, stderr=subprocess.STDOUT,
-                                stdin=subprocess.DEVNULL, start_new_session=True)
-        try:
-            deadline = time.monotonic() + 60
-            ready = False
-            while time.monotonic() < deadline:
-                if proc.poll() is not None:
-                    pytest.fail(f"server exited early ({proc.returncode}):\n{output()}")
-                try:
-                    with urllib.request.urlopen(f"http://127.0.0.1:{http_port}/readyz",
-                                                timeout=2) as r:
-                        if r.status == 200:
-                            ready = True
-                            break
-                except (urllib.error.URLError, ConnectionError, TimeoutError):
-                    pass
-                time.sleep(0.25)
-            assert ready, f"/readyz not 200 within 60 s:\n{output()}"
-
-            with urllib.request.urlopen(f"http://127.0.0.1:{http_port}/livez", timeout=5) as r:
-                assert r.status == 200
-            with socket.create_connection(("127.0.0.1", grpc_port), timeout=5):
-                pass                                        # gRPC listens on --grpc-port
-
-            proc.send_signal(signal.SIGTERM)
-            try:
-                rc = proc.wait(timeout=20)
-            except subprocess.TimeoutExpired:
-                pytest.fail(f"server did not exit within 20 s of SIGTERM:\n{output()}")
-            assert rc == 0, f"exit status {rc} after SIGTERM:\n{output()}"
-        finally:
-            # the server runs in its own process group: take down whatever is left of it
-            try:
-                os.killpg(proc.pid, signal.SIGKILL)
-            except (ProcessLookupError, PermissionError):
-                pass
-            if proc.poll() is None:
-                proc.wait(timeout=10)
+    serve_then_sigterm(argv, cwd, env, http_port, grpc_port, tmp_path / "server.log")
