@@ -124,6 +124,16 @@ def cmd_serve(args) -> int:
     return serve(ServerSettings.from_args(args))
 
 
+def _unavailable(name: str, missing: str):
+    def run(args) -> int:
+        print(f"error: vldrive {name} needs the '{missing}' package, which this install "
+              f"does not have (the server image holds the server only; pip install "
+              f"'vldrive[train]' for every command)", file=sys.stderr)
+        return 2
+    run.unavailable = True          # its flags are unknown here: main does not refuse them
+    return run
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="vldrive", description=__doc__)
     sub = p.add_subparsers(dest="cmd", required=True)
@@ -145,21 +155,31 @@ def main(argv: list[str] | None = None) -> int:
     # collect / train / eval / drive live in their own modules: each has add_arguments(p) and
     # run(args)
     commands = {"info": cmd_info, "smoke": cmd_smoke, "serve": cmd_serve}
-    for name, module, help_ in (
-            ("collect", "apps.data.collect",
+    # each needs the packages listed: an install without them (the server image has no sim/)
+    # still lists the command, which then says what it needs
+    for name, module, needs, help_ in (
+            ("collect", "apps.data.collect", ("sim",),
              "the simulator's expert drives the scenarios; writes an LMDrive-layout dataset"),
-            ("train", "apps.train", "train VLDrive (joint loss) on LMDrive-layout data"),
-            ("eval", "apps.evaluate",
+            ("train", "apps.train", (), "train VLDrive (joint loss) on LMDrive-layout data"),
+            ("eval", "apps.evaluate", ("sim",),
              "closed-loop DS / RC / IS per route-length split vs the expert and a floor"),
-            ("drive", "apps.drive",
+            ("drive", "apps.drive", ("sim",),
              "drive routes closed-loop and score them (vldrive-sim drive + the "
              "expert-controller driver)")):
         import importlib
+        import importlib.util
+        missing = [n for n in needs if importlib.util.find_spec(n) is None]
+        if missing:
+            sub.add_parser(name, help=f"{help_} [needs: {', '.join(missing)}]")
+            commands[name] = _unavailable(name, missing[0])
+            continue
         mod = importlib.import_module(module)
         mod.add_arguments(sub.add_parser(name, help=help_, description=mod.__doc__,
                                          formatter_class=argparse.RawDescriptionHelpFormatter))
         commands[name] = mod.run
-    args = p.parse_args(argv)
+    args, extra = p.parse_known_args(argv)
+    if extra and getattr(commands[args.cmd], "unavailable", False) is False:
+        p.error(f"unrecognized arguments: {' '.join(extra)}")
     try:
         return commands[args.cmd](args)
     except (ValueError, FileNotFoundError) as e:

@@ -37,8 +37,8 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 from PIL import Image  # noqa: E402
 
 from vldrive import sensors  # noqa: E402
-from vldrive.sensors import (FrameInput, ImageInput, SensorCodec, encode_jpeg,  # noqa: E402
-                           lidar_bytes)
+from vldrive.sensors import FrameInput, ImageInput, SensorCodec  # noqa: E402
+from sim.client import encode_image, lidar_bytes  # noqa: E402
 from vldrive.config import CAMERA_VIEWS, VLDriveConfig  # noqa: E402
 
 N_FRAMES = 16
@@ -112,7 +112,7 @@ def texture_frames() -> list[FrameInput]:
             li = Image.fromarray((low * 255).astype(np.uint8)).resize(
                 (w, h), Image.Resampling.BILINEAR)
             u = 0.7 * (np.asarray(li, dtype=np.float32) / 255.0) + 0.3 * rng.random((h, w, 3))
-            cams[v] = ImageInput(encoded=encode_jpeg(
+            cams[v] = ImageInput(encoded=encode_image(
                 np.clip(u * 255.0, 0, 255).astype(np.uint8), quality=90))
         out.append(FrameInput(cams, lidar(rng), 3.0))
     return out
@@ -123,7 +123,7 @@ def sim_frames() -> list[FrameInput]:
     spec = {"cameras": {v: {"width": w, "height": h} for v, (w, h) in SIZES.items()},
             "lidar": {"x_range": [-25.0, 35.0], "y_range": [-30.0, 30.0]}}
     rng = np.random.default_rng(1)
-    return [FrameInput({v: ImageInput(encoded=encode_jpeg(a, quality=90))
+    return [FrameInput({v: ImageInput(encoded=encode_image(a, quality=90))
                         for v, a in f.cameras.items()}, lidar(rng), float(f.speed))
             for f in synthetic_frames(spec, N_FRAMES, seed=0)]
 

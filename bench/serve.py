@@ -130,11 +130,11 @@ def make_arrays(spec: dict, t: int):
 
 def make_frames(spec: dict) -> list[dict]:
     """→ [{"cameras": {view: jpeg bytes}, "lidar": bytes}] × N_FRAMES."""
-    from vldrive.sensors import encode_jpeg, lidar_bytes
+    from sim.client import encode_image, lidar_bytes
     out = []
     for t in range(N_FRAMES):
         cams, pts = make_arrays(spec, t)
-        out.append({"cameras": {v: encode_jpeg(a, quality=90) for v, a in cams.items()},
+        out.append({"cameras": {v: encode_image(a, quality=90) for v, a in cams.items()},
                     "lidar": lidar_bytes(pts)})
     return out
 

@@ -337,21 +337,41 @@ def _rgb(img) -> np.ndarray:
     return np.ascontiguousarray(a)
 
 
-def encode_image(img, quality: int = 90) -> bytes:
-    """HxWx3 uint8 → JPEG bytes (PIL, quality 90 by default; deterministic)."""
+def encode_image(img, quality: int = 90, image_format: str = "jpeg",
+                 compress_level: int = 1) -> bytes:
+    """H×W×C (or H×W) uint8 → JPEG (PIL, quality 90 by default) or PNG (lossless; level 1
+    favours speed over size) bytes; deterministic. The one image encoder of the project: the
+    server only decodes."""
     from PIL import Image
+    a = np.asarray(img)
+    if a.dtype != np.uint8:
+        raise TypeError(f"camera image: expected uint8, got {a.dtype}")
+    if a.ndim not in (2, 3):
+        raise ValueError(f"camera image: expected H x W or H x W x C, got shape {a.shape}")
     buf = io.BytesIO()
-    Image.fromarray(_rgb(img)).save(buf, format="JPEG", quality=quality)
+    if image_format == "jpeg":
+        Image.fromarray(np.ascontiguousarray(a)).save(buf, format="JPEG", quality=quality)
+    elif image_format == "png":
+        Image.fromarray(np.ascontiguousarray(a)).save(buf, format="PNG",
+                                                      compress_level=compress_level)
+    else:
+        raise ValueError(f"image_format: 'jpeg' or 'png', got {image_format!r}")
     return buf.getvalue()
 
 
 def lidar_bytes(lidar) -> bytes:
-    """(N, 4) points → little-endian float32 bytes; bytes pass through; None → empty."""
+    """(N, 4) points (x, y, z, intensity) → little-endian float32 bytes; bytes pass through;
+    None or no points → empty."""
     if lidar is None:
         return b""
     if isinstance(lidar, (bytes, bytearray, memoryview)):
         return bytes(lidar)
-    return np.ascontiguousarray(lidar, dtype="<f4").tobytes()
+    p = np.ascontiguousarray(lidar, dtype="<f4")
+    if p.size == 0:
+        return b""
+    if p.ndim != 2 or p.shape[1] != 4:
+        raise ValueError(f"lidar: points must be N x 4, got shape {p.shape}")
+    return p.tobytes()
 
 
 def _check_format(image_format: str) -> None:

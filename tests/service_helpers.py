@@ -6,7 +6,8 @@ import base64
 import numpy as np
 import torch
 
-from vldrive.sensors import FrameInput, encode_png, lidar_bytes, raw_image
+from sim.client import encode_image, lidar_bytes
+from vldrive.sensors import FrameInput, raw_image
 from service.engine import Engine, StepInput
 from service.metrics import Metrics
 from service.settings import ServerSettings
@@ -57,7 +58,7 @@ def json_step(t: int, speed: float = 3.0, png: bool = False, **extra) -> dict:
     images = {}
     for k, v in cams.items():
         if png:
-            images[k] = {"encoded": base64.b64encode(encode_png(v)).decode()}
+            images[k] = {"encoded": base64.b64encode(encode_image(v, image_format="png")).decode()}
         else:
             images[k] = {"raw": {"data": base64.b64encode(v.tobytes()).decode(),
                                  "height": v.shape[0], "width": v.shape[1], "channels": 3}}

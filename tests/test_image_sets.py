@@ -224,6 +224,10 @@ def test_client_set_has_no_torch(client_set, tmp_path):
 
 def test_server_set_runs_vldrive_serve_help(server_set, tmp_path):
     _help(server_set, ["vldrive", "serve", "--help"], ("--http-port", "--grpc-port"), tmp_path)
+    # the commands that need the simulator are listed and say so, without a traceback
+    r = _run(server_set, ["vldrive", "drive", "--scenario", "all"], tmp_path)
+    assert r.returncode == 2, r.stdout + r.stderr
+    assert "vldrive drive needs the 'sim' package" in r.stderr and "Traceback" not in r.stderr
 
 
 def test_server_set_holds_no_client_side(server_set, tmp_path):

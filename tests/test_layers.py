@@ -53,3 +53,27 @@ def test_a_violation_is_caught(tmp_path, module, line, broken):
     section = out.split("Broken contracts", 1)[1]
     assert broken in section, section
     assert module.removesuffix(".py").replace("/", ".") in section, section
+
+
+def test_readme_map_matches_the_tree():
+    # every module of the five packages is named in the README's map, and every path the map
+    # names exists: the map cannot drift from the tree
+    import re
+    readme = (ROOT / "README.md").read_text()
+    section = readme.split("## The map", 1)[1].split("\n## ", 1)[0]
+    rows = [line for line in section.splitlines() if line.startswith("| `")]
+    named: set[str] = set()
+    for row in rows:
+        cell = row.split("|")[1]
+        paths = re.findall(r"`([^`]+)`", cell)
+        base = paths[0].rsplit("/", 1)[0] if "/" in paths[0].rstrip("/") else ""
+        for i, p in enumerate(paths):
+            full = p if (i == 0 or "/" in p) else f"{base}/{p}"
+            assert (ROOT / full).exists(), f"README map names {full}, which does not exist"
+            named.add(full.rstrip("/"))
+    for pkg in PACKAGES:
+        for f in sorted((ROOT / pkg).rglob("*.py")):
+            rel = f.relative_to(ROOT).as_posix()
+            if f.name == "__init__.py" or "/v1/" in rel:
+                continue
+            assert rel in named, f"{rel} is missing from the README's map"

@@ -12,8 +12,8 @@ import torch
 from PIL import Image
 
 from vldrive import sensors as codec_mod
-from vldrive.sensors import (FrameInput, ImageInput, SensorCodec, center_crop_box, encode_jpeg,
-                           encode_png, lidar_bytes, raw_image, resized_size)
+from vldrive.sensors import (FrameInput, ImageInput, SensorCodec, center_crop_box, raw_image, resized_size)
+from sim.client import encode_image, lidar_bytes
 from vldrive.errors import FieldError
 from vldrive.config import VLDriveConfig
 from vldrive.encoder import LMDriveEncoder
@@ -82,7 +82,7 @@ def frame(cams, points=None, speed=3.0):
 
 
 def png_cams(arrs):
-    return {v: ImageInput(encoded=encode_png(a)) for v, a in arrs.items()}
+    return {v: ImageInput(encoded=encode_image(a, image_format="png")) for v, a in arrs.items()}
 
 
 def raw_cams(arrs):
@@ -90,7 +90,7 @@ def raw_cams(arrs):
 
 
 def jpeg_cams(arrs, quality=95):
-    return {v: ImageInput(encoded=encode_jpeg(a, quality=quality)) for v, a in arrs.items()}
+    return {v: ImageInput(encoded=encode_image(a, quality=quality)) for v, a in arrs.items()}
 
 
 def ref_normalise(crop_u8):
@@ -194,7 +194,7 @@ def test_raw_accepts_bytearray_and_memoryview(tiny, tiny_cfg):
     cams = raw_cams(arrs)
     cams["left"] = dataclasses.replace(cams["left"], raw=bytearray(cams["left"].raw))
     cams["rear"] = dataclasses.replace(cams["rear"], raw=memoryview(cams["rear"].raw))
-    cams["front"] = ImageInput(encoded=bytearray(encode_png(arrs["front"])))
+    cams["front"] = ImageInput(encoded=bytearray(encode_image(arrs["front"], image_format="png")))
     out = tiny.decode(frame(cams), 0)
     for k in ref:
         assert torch.equal(ref[k], out[k])
@@ -365,8 +365,8 @@ UNDECODABLE = "cameras.left: cannot decode image (expected JPEG or PNG)"
 def lm_good(lm_cfg):
     """Valid LMDrive-size cameras (PNG front, JPEG sides) and a small cloud."""
     arrs = frame_arrays(lm_cfg, maker=smooth_image)
-    cams = {"front": ImageInput(encoded=encode_png(arrs["front"]))}
-    cams.update({v: ImageInput(encoded=encode_jpeg(arrs[v])) for v in SIDES})
+    cams = {"front": ImageInput(encoded=encode_image(arrs["front"], image_format="png"))}
+    cams.update({v: ImageInput(encoded=encode_image(arrs[v])) for v in SIDES})
     pts = np.array([[5.0, 5.0, 0.0, 0.5]] * 8, np.float32)
     return cams, pts
 
@@ -428,8 +428,8 @@ def test_undecodable(lm, lm_good, kind):
         "gif": lambda: pil_bytes(rgb, "GIF"),
         "bmp": lambda: pil_bytes(rgb, "BMP"),
         "tiff": lambda: pil_bytes(rgb, "TIFF"),
-        "truncated_jpeg": lambda: (lambda b: b[:len(b) // 2])(encode_jpeg(np.asarray(rgb))),
-        "truncated_png": lambda: (lambda b: b[:len(b) // 2])(encode_png(np.asarray(rgb))),
+        "truncated_jpeg": lambda: (lambda b: b[:len(b) // 2])(encode_image(np.asarray(rgb))),
+        "truncated_png": lambda: (lambda b: b[:len(b) // 2])(encode_image(np.asarray(rgb), image_format="png")),
         "jpeg_magic_only": lambda: b"\xff\xd8\xff\xe0" + b"\x00" * 20,
     }[kind]()
     img = ImageInput(encoded=data)
@@ -440,16 +440,16 @@ def test_undecodable(lm, lm_good, kind):
 def test_wrong_size(lm, lm_good):
     cams, pts = lm_good
     msg = "cameras.left: expected 400x300 (width x height), got 640x480"
-    for img in (ImageInput(encoded=encode_jpeg(smooth_image(640, 480))),
-                ImageInput(encoded=encode_png(smooth_image(640, 480))),
+    for img in (ImageInput(encoded=encode_image(smooth_image(640, 480))),
+                ImageInput(encoded=encode_image(smooth_image(640, 480), image_format="png")),
                 raw_image(smooth_image(640, 480))):
         raises_invalid(lambda: lm.decode(frame(with_view(cams, "left", img), pts), 0), msg)
     # transposed sizes are wrong too
-    img = ImageInput(encoded=encode_png(smooth_image(300, 400)))
+    img = ImageInput(encoded=encode_image(smooth_image(300, 400), image_format="png"))
     raises_invalid(lambda: lm.decode(frame(with_view(cams, "left", img), pts), 0),
                    "cameras.left: expected 400x300 (width x height), got 300x400")
     # the front expects its own size
-    img = ImageInput(encoded=encode_jpeg(smooth_image(400, 300)))
+    img = ImageInput(encoded=encode_image(smooth_image(400, 300)))
     raises_invalid(lambda: lm.decode(frame(with_view(cams, "front", img), pts), 0),
                    "cameras.front: expected 800x600 (width x height), got 400x300")
 
@@ -524,7 +524,7 @@ def _png_with_header(w, h):
 
 def _jpeg_with_header(w, h):
     """A small real JPEG with its SOF0 frame size patched to w x h."""
-    data = bytearray(encode_jpeg(smooth_image(16, 16)))
+    data = bytearray(encode_image(smooth_image(16, 16)))
     i = data.index(b"\xff\xc0")
     data[i + 5:i + 9] = struct.pack(">HH", h, w)
     return bytes(data)
@@ -549,7 +549,7 @@ def test_validation_happens_before_decoding(lm, lm_good, monkeypatch):
     loads = []
     monkeypatch.setattr(SensorCodec, "_load",
                         staticmethod(lambda view, im: loads.append(view)))
-    bad_rear = with_view(cams, "rear", ImageInput(encoded=encode_jpeg(smooth_image(64, 48))))
+    bad_rear = with_view(cams, "rear", ImageInput(encoded=encode_image(smooth_image(64, 48))))
     raises_invalid(lambda: lm.decode(frame(bad_rear, pts), 0),
                    "cameras.rear: expected 400x300 (width x height), got 64x48")
     raises_invalid(lambda: lm.decode(frame(cams, pts, speed=-2.5), 0),
@@ -572,8 +572,8 @@ def test_field_error_shape(lm, lm_good):
 
 def test_helpers_round_trip():
     a = noise_image(40, 30)
-    assert np.array_equal(np.asarray(Image.open(io.BytesIO(encode_png(a)))), a)
-    j = np.asarray(Image.open(io.BytesIO(encode_jpeg(smooth_image(40, 30), quality=95))))
+    assert np.array_equal(np.asarray(Image.open(io.BytesIO(encode_image(a, image_format="png")))), a)
+    j = np.asarray(Image.open(io.BytesIO(encode_image(smooth_image(40, 30), quality=95))))
     assert j.shape == (30, 40, 3)
     r = raw_image(a)
     assert (r.height, r.width, r.channels, r.encoded) == (30, 40, 3, None)
@@ -681,7 +681,7 @@ def test_exact_path_is_bit_identical_to_reference(which, maker, request):
     codec = SensorCodec(cfg)
     for seed in range(3):
         arrs = frame_arrays(cfg, maker=maker, seed=seed)
-        jpegs = {v: encode_jpeg(a, quality=90) for v, a in arrs.items()}
+        jpegs = {v: encode_image(a, quality=90) for v, a in arrs.items()}
         for cams, payloads in (({v: ImageInput(encoded=b) for v, b in jpegs.items()}, jpegs),
                                (png_cams(arrs), arrs), (raw_cams(arrs), arrs)):
             want = _ref_frame(cfg, payloads)
@@ -748,12 +748,12 @@ def test_fast_jpeg_keeps_validation(lm_cfg, lm_good, monkeypatch):
     assert out["rgb_front"].shape == (3, 224, 224) and out["rgb_rear"].shape == (3, 128, 128)
     raises_invalid(lambda: fast.decode(frame(with_view(cams, "left", ImageInput(
         encoded=b"definitely not an image")), pts), 0), UNDECODABLE, "cameras.left")
-    trunc = encode_jpeg(smooth_image(400, 300))
+    trunc = encode_image(smooth_image(400, 300))
     raises_invalid(lambda: fast.decode(frame(with_view(cams, "left", ImageInput(
         encoded=trunc[:len(trunc) // 2])), pts), 0), UNDECODABLE, "cameras.left")
     loads = []
     monkeypatch.setattr(SensorCodec, "_load", staticmethod(lambda view, im: loads.append(view)))
-    bad = with_view(cams, "rear", ImageInput(encoded=encode_jpeg(smooth_image(64, 48))))
+    bad = with_view(cams, "rear", ImageInput(encoded=encode_image(smooth_image(64, 48))))
     raises_invalid(lambda: fast.decode(frame(bad, pts), 0),
                    "cameras.rear: expected 400x300 (width x height), got 64x48")
     assert loads == []

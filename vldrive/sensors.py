@@ -97,7 +97,9 @@ class FrameInput:
     speed: float                       # m/s, finite, >= 0
 
 
-# --- client / test helpers ------------------------------------------------------------------
+# --- inputs from arrays (the training data path, tests) -----------------------------------
+# Encoding (JPEG / PNG, LiDAR bytes) is the client's side: sim.client.encode_image /
+# lidar_bytes. The core only decodes.
 
 def _as_uint8_image(array) -> np.ndarray:
     a = np.asarray(array)
@@ -108,21 +110,6 @@ def _as_uint8_image(array) -> np.ndarray:
     return np.ascontiguousarray(a)
 
 
-def encode_jpeg(array, quality: int = 90) -> bytes:
-    """H×W×3 (or H×W) uint8 → JPEG bytes."""
-    buf = io.BytesIO()
-    Image.fromarray(_as_uint8_image(array)).save(buf, format="JPEG", quality=quality)
-    return buf.getvalue()
-
-
-def encode_png(array, compress_level: int = 1) -> bytes:
-    """H×W×C (or H×W) uint8 → PNG bytes (lossless; level 1 favours speed over size)."""
-    buf = io.BytesIO()
-    Image.fromarray(_as_uint8_image(array)).save(buf, format="PNG",
-                                                 compress_level=compress_level)
-    return buf.getvalue()
-
-
 def raw_image(array) -> ImageInput:
     """H×W×C (or H×W) uint8 → a raw `ImageInput`."""
     a = _as_uint8_image(array)
@@ -130,18 +117,6 @@ def raw_image(array) -> ImageInput:
     c = 1 if a.ndim == 2 else a.shape[2]
     return ImageInput(raw=a.tobytes(), height=int(h), width=int(w), channels=int(c))
 
-
-def lidar_bytes(points) -> bytes:
-    """(N, 4) array of (x, y, z, intensity) → the wire format (little-endian float32)."""
-    p = np.asarray(points, dtype="<f4")
-    if p.size == 0:
-        return b""
-    if p.ndim != 2 or p.shape[1] != 4:
-        raise ValueError(f"points must be N x 4, got shape {p.shape}")
-    return np.ascontiguousarray(p).tobytes()
-
-
-# --- geometry (torchvision semantics) -------------------------------------------------------
 
 def resized_size(width: int, height: int, short_side: int) -> tuple[int, int]:
     """(width, height) after resizing the short side to ``short_side``; the long side is
