@@ -145,5 +145,7 @@ HEALTHCHECK --interval=10s --timeout=5s --start-period=60s --retries=3 \
 # `vldrive` itself receives the signal (no shell in between).
 STOPSIGNAL SIGTERM
 
+# On 0.0.0.0 the server refuses to start without VLDRIVE_API_KEY (comma-separated, one key
+# per client) unless VLDRIVE_ALLOW_UNAUTHENTICATED=1 says anyone who reaches the port may drive.
 ENTRYPOINT ["vldrive"]
 CMD ["serve", "--host", "0.0.0.0", "--http-port", "8000", "--grpc-port", "50051"]

@@ -40,7 +40,11 @@ services:
       # in the container. A checkpoint path is a path inside the container, e.g.
       # /checkpoints/vldrive-small with the volume below uncommented.
       VLDRIVE_CHECKPOINT:
+      # The server listens on 0.0.0.0 here and refuses to start without a key, unless
+      # VLDRIVE_ALLOW_UNAUTHENTICATED=1 says anyone who reaches the port may drive:
+      #   VLDRIVE_API_KEY=key-a,key-b docker compose up      (one key per client)
       VLDRIVE_API_KEY:
+      VLDRIVE_ALLOW_UNAUTHENTICATED:
     # volumes:
     #   - ./checkpoints:/checkpoints:ro
     #

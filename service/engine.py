@@ -77,18 +77,6 @@ class StepOutcome:
     model_ms: float
     total_ms: float
 
-    def to_dict(self) -> dict:
-        return {
-            "session_id": self.session_id, "frame_index": self.frame_index,
-            "waypoints": [{"x": x, "y": y} for x, y in self.waypoints],
-            "steer": self.steer, "throttle": self.throttle, "brake": self.brake,
-            "end_probability": self.end_probability, "end_fired": self.end_fired,
-            "kept_tokens": self.kept_tokens, "committed": self.committed,
-            "batch_size": self.batch_size,
-            "timings": {"queue_ms": self.queue_ms, "model_ms": self.model_ms,
-                        "total_ms": self.total_ms},
-        }
-
 
 @dataclass
 class _StepJob:

@@ -86,7 +86,12 @@ def create_app(engine: Engine) -> FastAPI:
         path = request.url.path
         route = request.scope.get("route")
         try:
-            if path.startswith("/v1/"):
+            # /metrics and the API documents are open unless --auth-metrics puts them behind
+            # the key too; /livez and /readyz stay open for the orchestrator and the proxy
+            guarded = path.startswith("/v1/") or (
+                settings.auth_metrics and path in ("/metrics", "/openapi.json", "/docs",
+                                                   "/docs/oauth2-redirect", "/redoc"))
+            if guarded:
                 if settings.api_key is not None:
                     auth = request.headers.get("authorization", "")
                     token = request.headers.get("x-api-key")      # as gRPC accepts it

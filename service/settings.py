@@ -3,6 +3,7 @@ then command-line flags (highest precedence)."""
 from __future__ import annotations
 
 import argparse
+import ipaddress
 import os
 from dataclasses import dataclass, fields
 
@@ -20,6 +21,10 @@ class ServerSettings:
     # bearer token / X-API-Key / gRPC metadata; unset = open. Several keys separated by commas:
     # one per client, each the owner of the sessions it opens (others get 404 for them)
     api_key: str | None = None
+    # without a key the server refuses to listen beyond loopback unless told that anyone who
+    # reaches the port may drive (a private network, a sidecar proxy that authenticates)
+    allow_unauthenticated: bool = False
+    auth_metrics: bool = False           # /metrics and /openapi.json, /docs need the key too
     max_sessions: int = 256
     session_ttl_s: float = 300.0
     max_batch: int = 32
@@ -97,7 +102,26 @@ class ServerSettings:
                 raise ValueError(f"{name}: must be > 0, got {getattr(self, name)}")
         if self.max_wait_ms < 0:
             raise ValueError(f"max_wait_ms: must be >= 0, got {self.max_wait_ms}")
+        if self.api_key is not None and not any(k.strip() for k in self.api_key.split(",")):
+            self.api_key = None                  # VLDRIVE_API_KEY= (empty): no key
+        if self.api_key is None and not self.allow_unauthenticated and not _loopback(self.host):
+            raise ValueError(
+                f"api_key: refusing to serve on {self.host} without an API key: set --api-key "
+                f"/ VLDRIVE_API_KEY (comma-separated, one per client), or pass "
+                f"--allow-unauthenticated (VLDRIVE_ALLOW_UNAUTHENTICATED=1) to let anyone who "
+                f"reaches the port drive")
+        if self.auth_metrics and self.api_key is None:
+            raise ValueError("auth_metrics: needs an API key (--api-key)")
         return self
+
+
+def _loopback(host: str) -> bool:
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False                           # a name: it may resolve anywhere
 
 
 def _caster(f):

@@ -333,8 +333,8 @@ def test_compose_env_uses_vldrive_prefix_with_defaults(compose):
     for key in ("VLDRIVE_PRESET", "VLDRIVE_DTYPE", "VLDRIVE_WORKERS", "VLDRIVE_THREADS"):
         assert re.fullmatch(r"\$\{" + key + r":-[^}]+\}", str(server_env[key])), \
             f"{key} should default via ${{{key}:-...}}: {server_env[key]!r}"
-    for key in ("VLDRIVE_CHECKPOINT", "VLDRIVE_API_KEY"):     # passed through only when set
-        assert key in server_env
+    for key in ("VLDRIVE_CHECKPOINT", "VLDRIVE_API_KEY", "VLDRIVE_ALLOW_UNAUTHENTICATED"):
+        assert key in server_env and server_env[key] in (None, ""), key   # only when set
 
 
 def test_compose_loadtest(compose, client_stage):
@@ -406,4 +406,9 @@ def test_image_entry_command_serves_and_drains_on_sigterm(final_stage, tmp_path)
     env = {k: v for k, v in os.environ.items() if not k.startswith("VLDRIVE_")}
     env.update({k: v for k, v in image_env(final_stage).items() if k != "PATH"})
     env["VLDRIVE_PRESET"] = "vldrive-tiny"
+    # the image listens on 0.0.0.0: without a key it refuses to start, and says why
+    r = subprocess.run(argv, cwd=cwd, env=env, capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2, r.stdout + r.stderr
+    assert "api_key: refusing to serve on 0.0.0.0 without an API key" in r.stderr, r.stderr
+    env["VLDRIVE_API_KEY"] = "image-test-key"
     serve_then_sigterm(argv, cwd, env, http_port, grpc_port, tmp_path / "server.log")

@@ -260,6 +260,7 @@ def test_server_set_runs_the_image_command(server_set, tmp_path):
     assert shipped == [["checkpoints/vldrive-mini"]], \
         f"the server stage should COPY the default model to {env['VLDRIVE_DEFAULT_CHECKPOINT']}"
     env["VLDRIVE_DEFAULT_CHECKPOINT"] = str(REPO / shipped[0][0])
+    env["VLDRIVE_API_KEY"] = "image-test-key"      # 0.0.0.0 needs a key (or an explicit opt-out)
     log = tmp_path / "server.log"
     serve_then_sigterm([str(venv / "bin" / cmd[0]), *args], tmp_path, _venv_env(venv, env),
                        http_port, grpc_port, log)
