@@ -57,3 +57,23 @@ def test_metrics_and_docs_behind_the_key_only_when_asked(auth_metrics):
         assert c.get("/v1/model", headers={"x-api-key": "s3cret"}).status_code == 200
     finally:
         eng.stop()
+
+
+def test_keys_never_reach_the_logs(caplog):
+    import logging
+    key, wrong = "k3y-never-logged", "wr0ng-never-logged"
+    eng = make_engine(api_key=key)
+    try:
+        with caplog.at_level(logging.DEBUG):
+            c = TestClient(create_app(eng))
+            h = {"authorization": f"Bearer {key}"}
+            sid = c.post("/v1/sessions", json={"instruction": "Turn left."}, headers=h).json()
+            c.get(f"/v1/sessions/{sid['session_id']}", headers=h)
+            assert c.get("/v1/model", headers={"x-api-key": wrong}).status_code == 401
+            c.delete(f"/v1/sessions/{sid['session_id']}", headers=h)
+        text = "\n".join(r.getMessage() for r in caplog.records)
+        assert "session created" in text                 # the logs were captured
+        assert key not in text and wrong not in text
+        assert sid["session_id"] not in text             # ids appear as digests only
+    finally:
+        eng.stop()
