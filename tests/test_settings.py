@@ -71,7 +71,9 @@ def test_keys_never_reach_the_logs(caplog):
             c.get(f"/v1/sessions/{sid['session_id']}", headers=h)
             assert c.get("/v1/model", headers={"x-api-key": wrong}).status_code == 401
             c.delete(f"/v1/sessions/{sid['session_id']}", headers=h)
-        text = "\n".join(r.getMessage() for r in caplog.records)
+        # the server's loggers (the test client's own httpx log names the URLs it fetched)
+        text = "\n".join(r.getMessage() for r in caplog.records
+                         if r.name.split(".")[0] in ("vldrive", "uvicorn", "service", "grpc"))
         assert "session created" in text                 # the logs were captured
         assert key not in text and wrong not in text
         assert sid["session_id"] not in text             # ids appear as digests only
