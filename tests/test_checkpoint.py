@@ -1,4 +1,5 @@
 """Checkpoint round trip (bit-exact), strict loading, HF LLaMA import, no unpickling."""
+import dataclasses
 import json
 
 import pytest
@@ -97,11 +98,11 @@ def test_pickle_files_are_never_loaded(tmp_path):
         import_hf_llama(d)
 
 
-def _hf_llama(tmp_path, shard=False):
+def _hf_llama(tmp_path, shard=False, rope_theta=10000.0):
     hc = transformers.LlamaConfig(vocab_size=320, hidden_size=64, intermediate_size=160,
                                   num_hidden_layers=2, num_attention_heads=4,
-                                  num_key_value_heads=2, rope_theta=10000.0, rms_norm_eps=1e-5,
-                                  max_position_embeddings=256)
+                                  num_key_value_heads=2, rope_theta=rope_theta,
+                                  rms_norm_eps=1e-5, max_position_embeddings=256)
     torch.manual_seed(1)
     m = transformers.LlamaForCausalLM(hc).eval()
     d = tmp_path / ("hf_sharded" if shard else "hf")
@@ -150,5 +151,59 @@ def test_hf_config_refusals(tmp_path):
     with pytest.raises(ConfigError, match="^hidden_act: only silu"):
         import_hf_llama(d)
     (d / "config.json").write_text(json.dumps({**base, "rope_scaling": {"type": "linear"}}))
-    with pytest.raises(ConfigError, match="^rope_scaling: not supported"):
+    with pytest.raises(ConfigError, match="^rope_scaling: rope_type .linear. is not supported"):
         import_hf_llama(d)
+
+
+def test_import_hf_llama_reads_rope_parameters_of_transformers_5(tmp_path):
+    # Llama-3's theta with GQA, from the config transformers 5 writes (rope_parameters, no
+    # top-level rope_theta): reading only the old key would give 10000 and differ at once
+    ref, d = _hf_llama(tmp_path, rope_theta=500000.0)
+    written = json.loads((d / "config.json").read_text())
+    assert "rope_theta" not in written and written["rope_parameters"]["rope_theta"] == 500000.0
+    cfg, sd = import_hf_llama(d)
+    assert cfg.rope_theta == 500000.0 and (cfg.n_heads, cfg.n_kv_heads) == (4, 2)
+    lm = LiteLM(cfg).eval()
+    lm.load_state_dict(sd, strict=True)
+    ids = torch.randint(0, 320, (1, 40))
+    z = torch.zeros(1, 40, dtype=torch.long)
+    lay = TokenLayout(torch.ones(1, 40, dtype=torch.bool), torch.arange(40)[None], z, z, z - 1,
+                      torch.ones(1, 40, dtype=torch.bool))
+    with torch.no_grad():
+        want = ref.model(input_ids=ids).last_hidden_state
+        got = lm.forward_full(lm.embed_tokens(ids), lay, attention="causal")
+        wrong = LiteLM(dataclasses.replace(cfg, rope_theta=10000.0)).eval()
+        wrong.load_state_dict(sd, strict=True)
+        off = wrong.forward_full(wrong.embed_tokens(ids), lay, attention="causal")
+    assert (got - want).abs().max() <= 1e-5
+    assert (off - want).abs().max() > 1e-3          # the test can tell a wrong theta
+
+
+@pytest.mark.parametrize("extra, message", [
+    ({"rope_parameters": {"rope_type": "llama3", "factor": 8.0, "rope_theta": 500000.0}},
+     "^rope_parameters: rope_type 'llama3' is not supported"),
+    ({"rope_parameters": {"rope_type": "default", "rope_theta": 1e4, "factor": 2.0}},
+     "^rope_parameters: 'factor' is not supported"),
+    ({"rope_scaling": {"type": "linear", "factor": 2.0}},
+     "^rope_scaling: rope_type 'linear' is not supported"),
+    ({"rope_theta": 10000.0, "rope_parameters": {"rope_type": "default", "rope_theta": 5e5}},
+     "^rope_theta: the config gives several values"),
+])
+def test_hf_rope_refusals(tmp_path, extra, message):
+    d = tmp_path / "hf"
+    d.mkdir()
+    base = dict(vocab_size=11, hidden_size=8, num_hidden_layers=1, num_attention_heads=2,
+                intermediate_size=16)
+    (d / "config.json").write_text(json.dumps({**base, **extra}))
+    with pytest.raises(ConfigError, match=message):
+        import_hf_llama(d)
+
+
+def test_hf_rope_theta_old_and_new_keys():
+    from vldrive.checkpoint import hf_llama_config
+    base = dict(vocab_size=11, hidden_size=8, num_hidden_layers=1, num_attention_heads=2,
+                intermediate_size=16)
+    assert hf_llama_config({**base, "rope_theta": 250000.0}).rope_theta == 250000.0
+    assert hf_llama_config({**base, "rope_parameters": {"rope_type": "default",
+                                                         "rope_theta": 5e5}}).rope_theta == 5e5
+    assert hf_llama_config(base).rope_theta == 10000.0

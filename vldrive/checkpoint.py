@@ -102,13 +102,40 @@ def load_checkpoint(directory: str | Path, dtype: str | torch.dtype = "fp32",
 
 # ---------------------------------------------------------------- HF LLaMA-family import
 
+def _hf_rope_theta(hf: dict) -> float:
+    """RoPE base from an HF config of either generation, refusing scaled RoPE.
+
+    transformers ≥ 5 writes ``rope_parameters: {"rope_type", "rope_theta", ...}`` and no
+    top-level ``rope_theta``; older versions write ``rope_theta`` and ``rope_scaling``. Reading
+    only the old key silently turned a non-default theta (Llama-3's 500000) into 10000, and
+    scaled RoPE (linear, dynamic, yarn, llama3, ...) changes every frequency: this LM implements
+    plain RoPE only, so anything but the default type is refused, not approximated.
+    """
+    params = hf.get("rope_parameters") or {}
+    scaling = hf.get("rope_scaling") or {}
+    for key, spec in (("rope_parameters", params), ("rope_scaling", scaling)):
+        if not isinstance(spec, dict):
+            raise ConfigError(f"{key}: expected an object, got {spec!r}")
+        kind = spec.get("rope_type", spec.get("type", "default"))
+        if kind != "default":
+            raise ConfigError(f"{key}: rope_type {kind!r} is not supported (plain RoPE only), "
+                              f"got {spec!r}")
+        extra = sorted(set(spec) - {"rope_type", "type", "rope_theta"})
+        if extra:
+            raise ConfigError(f"{key}: {extra[0]!r} is not supported (plain RoPE only)")
+    thetas = {float(v) for v in (params.get("rope_theta"), hf.get("rope_theta"),
+                                 scaling.get("rope_theta")) if v is not None}
+    if len(thetas) > 1:
+        raise ConfigError(f"rope_theta: the config gives several values {sorted(thetas)}")
+    return thetas.pop() if thetas else 10000.0
+
+
 def hf_llama_config(hf: dict) -> LMConfig:
     """HF LlamaConfig dict → LMConfig; refuses what this LM does not implement."""
     act = hf.get("hidden_act", "silu")
     if act != "silu":
         raise ConfigError(f"hidden_act: only silu (SwiGLU) is supported, got {act!r}")
-    if hf.get("rope_scaling"):
-        raise ConfigError(f"rope_scaling: not supported, got {hf['rope_scaling']!r}")
+    theta = _hf_rope_theta(hf)
     if hf.get("attention_bias") or hf.get("mlp_bias"):
         raise ConfigError("attention_bias: biased projections are not supported")
     heads = hf["num_attention_heads"]
@@ -118,7 +145,7 @@ def hf_llama_config(hf: dict) -> LMConfig:
                     n_layers=hf["num_hidden_layers"], n_heads=heads,
                     n_kv_heads=hf.get("num_key_value_heads") or heads,
                     ffn_dim=hf["intermediate_size"],
-                    rope_theta=float(hf.get("rope_theta", 10000.0)),
+                    rope_theta=theta,
                     norm_eps=float(hf.get("rms_norm_eps", 1e-6)))
 
 
