@@ -65,3 +65,54 @@ def test_qformer_outputs_one_token_per_kept_query_and_ignores_padding():
     # TE is live: another history changes the result
     c = mefa(f, torch.randn_like(f), idx, torch.ones(1, 3, dtype=torch.bool))
     assert (a - c).abs().max() > 1e-4
+
+
+def _reconstruction_setup(seed=0):
+    from vldrive.config import PruningConfig
+    from vldrive.pruning import TokenReconstructor
+    torch.manual_seed(seed)
+    n, c, h = 8, 16, 12
+    rec = TokenReconstructor(n, c, h, PruningConfig(rec_layers=1, rec_heads=2, rec_ffn_dim=32))
+    hard = torch.tensor([[1, 0, 1, 0, 0, 1, 0, 0]], dtype=torch.float32)
+    idx, valid, _ = pack_kept(hard)
+    fv = torch.randn(1, idx.shape[1], h)
+    feats = torch.randn(1, n, c)
+    return rec, hard, idx, valid, fv, feats
+
+
+def _mask_grad(rec, hard, idx, valid, fv, feats):
+    # the straight-through mask: value exactly `hard`, gradient 1 w.r.t. `soft`
+    soft = torch.full_like(hard, 0.5, requires_grad=True)
+    mask = hard + (soft - soft.detach())
+    out = rec(fv, idx, valid, mask, feats)
+    # L_rec over the pruned tokens against a FIXED target, so that F can reach the mask's
+    # gradient only through the reconstruction's input (eq. 8), not through the loss
+    target = torch.linspace(-1, 1, out.numel()).reshape(out.shape)
+    ((out - target) ** 2 * (1 - hard)[..., None]).sum().backward()
+    return out.detach(), soft.grad[0].clone()
+
+
+def test_reconstruction_input_is_eq8():
+    # forward value: MLP(F^v) at kept positions, e at pruned ones (F enters only the gradient)
+    rec, hard, idx, valid, fv, feats = _reconstruction_setup()
+    out, _ = _mask_grad(rec, hard, idx, valid, fv, feats)
+    out2, _ = _mask_grad(rec, hard, idx, valid, fv, feats + 100.0)
+    assert torch.allclose(out, out2, atol=1e-5)
+
+
+def test_reconstruction_gradient_to_a_pruned_mask_depends_on_its_content():
+    # paper eq. 8: ∂F^rec_j/∂M_j = F_j − e_j for a pruned token j, so the reconstruction loss's
+    # pull on that token's keep decision changes with the token's own features; a version that
+    # builds ⟨MLP(F^v), F⟩ without F gives −e_j whatever F_j is
+    rec, hard, idx, valid, fv, feats = _reconstruction_setup()
+    _, g = _mask_grad(rec, hard, idx, valid, fv, feats)
+    changed = feats.clone()
+    changed[0, 3] += torch.randn(feats.shape[-1]) * 3.0              # token 3 is pruned
+    _, g2 = _mask_grad(rec, hard, idx, valid, fv, changed)
+    assert (g2[3] - g[3]).abs() > 1e-3
+    assert torch.allclose(g2[[0, 2, 5]], g[[0, 2, 5]])               # kept tokens: MLP(F^v)
+    # and it is the content term: with F_j = e_j, ⟨·⟩_j − e_j = 0 and M_j gets no gradient
+    same = feats.clone()
+    same[0, 3] = rec.mask_embed.detach()[3]
+    _, g3 = _mask_grad(rec, hard, idx, valid, fv, same)
+    assert g3[3].abs() < 1e-6 and g3[1].abs() > 1e-6

@@ -293,7 +293,7 @@ class VLDrive(nn.Module):
         fv, idx, valid, counts, mask, log_probs = self.connect(flat, mem_flat, sample)
         rec = None
         if self.reconstructor is not None and self.training:
-            rec = self.reconstructor(fv, idx, valid, mask)              # (n, N, C)
+            rec = self.reconstructor(fv, idx, valid, mask, flat)        # (n, N, C)
         if sel is not None:        # scatter back to (B·T, …); unconnected frames stay zero
             n_all = B * T
             fv = fv.new_zeros((n_all,) + fv.shape[1:]).index_put((sel,), fv)

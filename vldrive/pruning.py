@@ -6,9 +6,11 @@ Gumbel-Softmax mask with the straight-through gradient; inference keeps tokens w
 P(keep) > P(drop), deterministically. Both paths enforce a minimum kept count so a frame
 never vanishes; the kept count varies per frame, so batches downstream are ragged.
 
-Token reconstruction (training only): MLP(F^v) is placed back at the kept positions, a learnable
-per-position embedding fills the pruned ones (MAE-style), and a 4-layer transformer predicts the
-original features; L_rec is taken over the pruned tokens (see losses.py).
+Token reconstruction (training only, paper eq. 8): MLP(F^v) is put back into the frame's original
+features F at the kept positions, the keep mask selects between that and a learnable
+per-position embedding (MAE-style) — so the mask's gradient carries each token's content — and a
+4-layer transformer predicts the original features; L_rec is taken over the pruned tokens
+(see losses.py).
 """
 from __future__ import annotations
 
@@ -103,11 +105,22 @@ class TokenReconstructor(nn.Module):
         self.out = nn.Linear(dim, dim)
 
     def forward(self, fv: torch.Tensor, idx: torch.Tensor, valid: torch.Tensor,
-                mask: torch.Tensor) -> torch.Tensor:
+                mask: torch.Tensor, feats: torch.Tensor) -> torch.Tensor:
+        """fv (B, K, H_lm) kept tokens after MEFA at idx / valid (B, K); mask (B, N) the keep
+        decision M with its straight-through gradient; feats (B, N, C) the frame's original F.
+
+        Eq. 8: F^rec = ⟨MLP(F^v), F⟩·M + e·(1 − M), where ⟨MLP(F^v), F⟩ is F with MLP(F^v)
+        put in at the kept positions. The forward value is MLP(F^v) where kept and e where
+        pruned; F matters through the gradient: ∂F^rec_j/∂M_j = ⟨·⟩_j − e_j, so for a pruned
+        token the reconstruction loss's pull on its mask depends on its content F_j — how
+        reconstruction steers pruning (without F it would be −e_j for every token alike).
+        """
         B, N = mask.shape
         aligned = self.align(fv) * valid[..., None]                     # (B, K, C)
         placed = aligned.new_zeros(B, N, aligned.shape[-1])
-        placed = placed.scatter_add(1, idx[..., None].expand_as(aligned), aligned)  # ⟨MLP(F^v), F⟩
+        placed = placed.scatter_add(1, idx[..., None].expand_as(aligned), aligned)
+        kept = mask.detach() > 0.5                                      # (B, N), as pack_kept
+        merged = torch.where(kept[..., None], placed, feats.to(placed.dtype))  # ⟨MLP(F^v), F⟩
         m = mask[..., None].to(placed.dtype)                            # (B, N, 1), carries ST grad
-        rec_in = placed * m + self.mask_embed * (1.0 - m) + self.pos_embed
+        rec_in = merged * m + self.mask_embed * (1.0 - m) + self.pos_embed
         return self.out(self.norm(self.blocks(rec_in)))                 # (B, N, C)
