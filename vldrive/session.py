@@ -15,18 +15,32 @@ its session (and its batch-mates) exactly as they were, texts included.
 Text is validated once, by :func:`check_text`: the tokenizer's checks on the client's string,
 the session's token budget and the model's vocabulary. What it returns (:class:`Text`) is
 what the model's step takes; the step does not check it again.
+
+Serialisation (for a journal that outlives the process, service/journal.py): a session is
+written as a full snapshot (:meth:`DriveSession.to_record` / :meth:`DriveSession.from_record`)
+plus the deltas of each commit since (:meth:`DriveSession.take_deltas` /
+:meth:`DriveSession.apply_deltas`). A delta is exactly what the commit methods were given (the
+memory-bank frame, the K/V rows the frame cache took, the new text segments, the controller's
+windows, the frame index, whether the instruction ended), so replaying it runs the very same
+commit code: the rebuilt session is bit-identical, stale ring rows included. Both are
+safetensors bytes (tensors) with one JSON header in the metadata; never pickle.
 """
 from __future__ import annotations
 
+import json
 from collections import deque
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from typing import Any
 
 import torch
+from safetensors import SafetensorError
+from safetensors.torch import load as _st_load, save as _st_save
 
-from .control import Controller
+from .control import Controller, ControllerConfig
 from .errors import FieldError
-from .kv_cache import TextKV, VisualKV
+from .kv_cache import TextKV, VisualKV, _empty
+
+RECORD_VERSION = 1                # the layout of to_record / take_deltas; bumped on change
 
 __all__ = ["Text", "EMPTY_TEXT", "check_text", "TextUpdate", "DriveSession"]
 
@@ -107,6 +121,10 @@ class DriveSession:
     frames_seen: int = 0                      # sensor frames stepped in this session
     frames_since_reset: int = 0               # since the visual cache was last cleared
     last_frame_index: int = -1                # the client's index of the last frame stepped
+    # commits since the last take_deltas(), when a journal wants them (None: not recorded).
+    # Entries hold references to tensors no later step writes to (new rows, a frame's
+    # features, a new text buffer); take_deltas serialises and clears them.
+    pending: list | None = field(default=None, repr=False, compare=False)
 
     def __post_init__(self):
         if self.text is None:
@@ -154,6 +172,19 @@ class DriveSession:
     def commit_text(self, update: TextUpdate | None) -> None:
         if update is None:
             return
+        if self.pending is not None:
+            # the new segments: all of a new instruction's text, else what follows the
+            # current text (a notice is written after it into a copy of the same buffer)
+            base = 0 if update.restart else self.text.length
+            t = update.text
+            rows = (t.buf[:, :, :, base:t.length] if t.buf is not None and t.length > base
+                    else None)
+            self.pending.append(({"kind": "text", "restart": update.restart, "base": base,
+                                  "lengths": list(t.segment_lengths),
+                                  "arrivals": list(t.segment_arrivals),
+                                  "text_ids": [list(x) for x in update.text_ids],
+                                  "instruction": update.instruction,
+                                  "notices": list(update.notices)}, {"rows": rows}))
         self.text, self.text_ids = update.text, update.text_ids
         self.instruction, self.notices = update.instruction, update.notices
         if update.restart:
@@ -172,6 +203,12 @@ class DriveSession:
         while len(self.memory) > self.memory_frames:
             self.memory.popleft()
         committed = self.commits_next
+        if self.pending is not None:
+            self.pending.append(({"kind": "frame", "clear": bool(end_fired and clear_on_end),
+                                  "controller": None if controller is None
+                                  else controller.state_dict(),
+                                  "frame_index": frame_index},
+                                 {"feat": feat, "rows": new_rows if committed else None}))
         evicted = 0
         if committed:
             # the next frame sees at most window−1 cached frames plus itself
@@ -196,3 +233,139 @@ class DriveSession:
         self.notices = []
         self.frames_since_reset = 0
 
+
+    # ------------------------------------------------------------------ serialisation
+    def to_record(self) -> bytes:
+        """The whole session as bytes (safetensors; one JSON header in its metadata): every
+        buffer at full capacity, so :meth:`from_record` gives a bit-identical session."""
+        tensors: dict[str, torch.Tensor] = {}
+        if self.memory:
+            tensors["memory"] = torch.stack(list(self.memory))          # (M, N, C)
+        if self.text.buf is not None:
+            tensors["text"] = self.text.buf                             # (L, 2, nkv, cap, d)
+        if self.vis.buf is not None:
+            tensors["vis"] = self.vis.buf                               # (L, 2, nkv, cap, d)
+        head = {
+            "record": RECORD_VERSION,
+            "n_layers": self.n_layers, "memory_frames": self.memory_frames,
+            "frame_window": self.frame_window, "lm_frame_stride": self.lm_frame_stride,
+            "text_capacity": self.text_capacity, "tokens_per_frame": self.tokens_per_frame,
+            "vehicle_id": self.vehicle_id, "seed": self.seed,
+            "controller_config": asdict(self.controller.config),
+            "controller": self.controller.state_dict(),
+            "text_lengths": list(self.text.segment_lengths),
+            "text_arrivals": list(self.text.segment_arrivals),
+            "vis_start": self.vis.start, "vis_tokens": self.vis.n_tokens,
+            "vis_next_pos": self.vis.next_pos, "vis_frames": list(self.vis.frame_lengths),
+            "instruction": self.instruction, "notices": list(self.notices),
+            "text_ids": [list(x) for x in self.text_ids],
+            "frames_seen": self.frames_seen, "frames_since_reset": self.frames_since_reset,
+            "last_frame_index": self.last_frame_index,
+        }
+        return _pack(head, tensors)
+
+    @classmethod
+    def from_record(cls, data: bytes, device: torch.device | str | None = None) -> "DriveSession":
+        """The session :meth:`to_record` wrote (ValueError naming ``record`` if it is not one)."""
+        h, t = _unpack(data, "record", device)
+        cfg = ControllerConfig(**h["controller_config"])
+        ctrl = Controller(cfg)
+        ctrl.load_state_dict(h["controller"])
+        s = cls(h["n_layers"], h["memory_frames"], h["frame_window"], h["lm_frame_stride"],
+                h["text_capacity"], h["tokens_per_frame"], h["vehicle_id"], h["seed"], ctrl)
+        if "memory" in t:
+            s.memory = deque(t["memory"].unbind(0))
+        s.text.buf = t.get("text")
+        s.text.segment_lengths = list(h["text_lengths"])
+        s.text.segment_arrivals = list(h["text_arrivals"])
+        s.vis.buf = t.get("vis")
+        s.vis.start, s.vis._n_tokens = h["vis_start"], h["vis_tokens"]
+        s.vis.next_pos, s.vis.frame_lengths = h["vis_next_pos"], deque(h["vis_frames"])
+        s.instruction, s.notices = h["instruction"], list(h["notices"])
+        s.text_ids = [list(x) for x in h["text_ids"]]
+        s.frames_seen, s.frames_since_reset = h["frames_seen"], h["frames_since_reset"]
+        s.last_frame_index = h["last_frame_index"]
+        return s
+
+    def take_deltas(self) -> bytes | None:
+        """The commits since the last call, as bytes for :meth:`apply_deltas` (None if there
+        were none); starts recording if it was off."""
+        entries, self.pending = self.pending or [], []
+        if not entries:
+            return None
+        head, tensors = [], {}
+        for i, (meta, ts) in enumerate(entries):
+            names = {}
+            for k, v in ts.items():
+                if v is not None:
+                    names[k] = f"{i}.{k}"
+                    tensors[names[k]] = v
+            head.append({**meta, "tensors": names})
+        return _pack({"record": RECORD_VERSION, "deltas": head}, tensors)
+
+    def apply_deltas(self, data: bytes) -> None:
+        """Replay what :meth:`take_deltas` wrote, through the same commit methods."""
+        h, t = _unpack(data, "deltas", self._device())
+        pending, self.pending = self.pending, None          # a replay records nothing
+        try:
+            for d in h["deltas"]:
+                ts = {k: t[name] for k, name in d["tensors"].items()}
+                if d["kind"] == "text":
+                    text = TextKV(self.n_layers, self.text_capacity) if d["restart"] else self.text
+                    rows = ts.get("rows")                   # (L, 2, nkv, n, d)
+                    if rows is not None:
+                        if text.buf is None:
+                            text.buf = _empty((*rows.shape[:3], text.capacity, rows.shape[4]),
+                                              rows.dtype, rows.device)
+                        text.buf[:, :, :, d["base"]:d["base"] + rows.shape[3]] = rows
+                    text.segment_lengths = list(d["lengths"])
+                    text.segment_arrivals = list(d["arrivals"])
+                    self.commit_text(TextUpdate(text, [list(x) for x in d["text_ids"]],
+                                                d["instruction"], list(d["notices"]),
+                                                d["restart"]))
+                elif d["kind"] == "frame":
+                    ctrl = None
+                    if d["controller"] is not None:
+                        ctrl = self.controller.copy()
+                        ctrl.load_state_dict(d["controller"])
+                    self.commit_frame(ts["feat"], ts.get("rows"), d["clear"], True, ctrl,
+                                      d["frame_index"])
+                else:
+                    raise ValueError(f"deltas: unknown kind {d['kind']!r}")
+        finally:
+            self.pending = pending
+
+    def _device(self):
+        for t in (self.text.buf, self.vis.buf, *self.memory):
+            if t is not None:
+                return t.device
+        return None
+
+
+def _pack(head: dict, tensors: dict[str, torch.Tensor]) -> bytes:
+    ts = {k: v.detach().contiguous().cpu() for k, v in tensors.items()}
+    return _st_save(ts, metadata={"vldrive": json.dumps(head, separators=(",", ":"))})
+
+
+def _unpack(data: bytes, what: str, device) -> tuple[dict, dict[str, torch.Tensor]]:
+    try:
+        meta = json.loads(_st_metadata(data)["vldrive"])
+        with torch.inference_mode(False):
+            # plain tensors (not inference ones): the caches are written in place later
+            tensors = _st_load(bytes(data))
+            if device is not None:
+                tensors = {k: v.to(device) for k, v in tensors.items()}
+    except (KeyError, ValueError, SafetensorError) as e:
+        raise ValueError(f"{what}: not a session {what}: {e}") from None
+    if meta.get("record") != RECORD_VERSION:
+        raise ValueError(f"{what}: record version {meta.get('record')!r}, "
+                         f"this build reads {RECORD_VERSION}")
+    return meta, tensors
+
+
+def _st_metadata(data: bytes) -> dict:
+    """The safetensors header's __metadata__ (8-byte little-endian length, then JSON)."""
+    n = int.from_bytes(bytes(data[:8]), "little")
+    if not 0 < n <= len(data) - 8:
+        raise ValueError("truncated header")
+    return json.loads(bytes(data[8:8 + n])).get("__metadata__") or {}
