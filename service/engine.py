@@ -15,15 +15,28 @@ go to `VLDrive.step` with the frame, which commits each session only if its step
 failed step leaves it, texts included, exactly as it was). A client that goes away mid-step
 changes nothing: the step completes or is dropped as a whole, and the next frame must carry a
 larger frame index either way.
+
+Idempotent steps: a session keeps its last few answers by frame index, so a step retried with
+a frame index already applied gets the same answer back, never a second application (an older
+index stays FAILED_PRECONDITION).
+
+With a journal (``--state-store redis://…``, service/journal.py) every committed change of a
+session — a step, a text change, its creation — is written to Redis before its answer goes
+out, and a session this process does not hold, or holds at an older version than the
+journal's (one cheap version check per request), is rebuilt from there first: any replica can
+serve any session. A write that fails (Redis unreachable, or another replica committed the
+same version first) drops this process's copy and answers UNAVAILABLE; the client's retry
+rebuilds the session from the journal, where that frame was not applied.
 """
 from __future__ import annotations
 
 import hashlib
 import logging
 import os
+import json
 import threading
 import time
-from collections import deque
+from collections import OrderedDict, deque
 from concurrent.futures import Future
 from dataclasses import dataclass, field
 
@@ -31,7 +44,7 @@ import torch
 
 from vldrive.errors import FieldError
 from vldrive.model import VLDrive
-from vldrive.session import EMPTY_TEXT, Text
+from vldrive.session import EMPTY_TEXT, DriveSession, Text
 from vldrive.sensors import FrameInput, SensorCodec
 from vldrive.synthetic import synthetic_sensors
 from vldrive.tokenizer import InstructionTokenizer
@@ -42,6 +55,8 @@ from .sessions import Session, SessionStore
 from .settings import ServerSettings
 
 log = logging.getLogger("vldrive.engine")
+
+KEEP_ANSWERS = 4            # answers a session keeps for retried steps (newest frame indices)
 
 
 def log_id(session_id: str) -> str:
@@ -89,6 +104,19 @@ class StepOutcome:
                         "total_ms": self.total_ms},
         }
 
+    def to_json(self) -> dict:
+        """Every field as JSON (floats round-trip exactly): the journal's copy of an answer."""
+        return {k: getattr(self, k) for k in self.__dataclass_fields__}
+
+    @classmethod
+    def from_json(cls, d: dict) -> "StepOutcome":
+        return cls(**{**d, "waypoints": [tuple(w) for w in d["waypoints"]]})
+
+
+def _not_found(session_id: str) -> ServiceError:
+    return ServiceError(Code.NOT_FOUND, f"session_id: no session {session_id!r}",
+                        field="session_id")
+
 
 @dataclass
 class _StepJob:
@@ -121,8 +149,19 @@ class Engine:
         self.metrics = metrics or Metrics()
         self.clock = clock
         self.codec = SensorCodec(model.cfg)
-        self.store = SessionStore(settings.max_sessions, settings.session_ttl_s, clock=clock,
+        self.journal = None
+        local_limit = settings.max_sessions
+        if settings.state_store:
+            from .journal import Journal
+
+            self.journal = Journal(settings.state_store, settings.session_ttl_s,
+                                   settings.max_sessions, settings.state_snapshot_every)
+            # the store is then a cache of the journal's sessions (it also holds copies of
+            # sessions other replicas serve now, until they idle out): Redis counts the limit
+            local_limit = 1 << 40
+        self.store = SessionStore(local_limit, settings.session_ttl_s, clock=clock,
                                   on_expire=self.metrics.evictions.inc)
+        self._device = next(model.parameters()).device
         self._queue: deque = deque()
         self._cond = threading.Condition()
         self._stop = False
@@ -250,6 +289,11 @@ class Engine:
         self.metrics.live_sessions.set(len(self.store))
         try:
             self._submit(_TextJob(sess, "instruction", text)).result()
+            if self.journal is not None:
+                # version 0: the snapshot after the first instruction; changes are recorded
+                # from here on
+                sess.core.pending = []
+                self.journal.create(sess.id, owner, sess.core.to_record())
         except BaseException:
             self.store.release(sess)
             self.store.close(sess.id, owner)
@@ -260,21 +304,141 @@ class Engine:
                  log_id(sess.id), vehicle_id, w, s, text.text)
         return sess.summary(self.clock())
 
+    # ------------------------------------------------------------------ journal
+    def _session(self, session_id: str, owner: str | None, acquire: bool = False) -> Session:
+        """The session, from this process or (journal) rebuilt from Redis; acquire=True marks
+        it busy (SessionStore.acquire)."""
+        if self.journal is None:
+            return (self.store.acquire if acquire else self.store.get)(session_id, owner)
+        s = self.store.peek(session_id)
+        if s is not None and s.busy:
+            # an operation on it is in flight here: the store answers (ABORTED for a second
+            # operation; a read sees the local copy)
+            return (self.store.acquire if acquire else self.store.get)(session_id, owner)
+        head = self.journal.version(session_id)
+        if head is None or head[1] != owner:
+            if s is not None and head is None:
+                self.store.discard(s)             # closed or expired on another replica
+                self.metrics.live_sessions.set(len(self.store))
+            raise _not_found(session_id)
+        if s is None or s.version != head[0]:
+            if s is not None:
+                self.store.discard(s)             # another replica stepped it since
+            self._rebuild(session_id, owner)
+        else:
+            self.store.touch(s)                   # in use fleet-wide: not idle here either
+        return (self.store.acquire if acquire else self.store.get)(session_id, owner)
+
+    def _rebuild(self, session_id: str, owner: str | None) -> Session:
+        t0 = time.monotonic()
+        rec = self.journal.load(session_id)
+        if rec is None or rec.owner != owner:
+            raise _not_found(session_id)
+        try:
+            core = DriveSession.from_record(rec.snapshot, device=self._device)
+            for d in rec.deltas:
+                core.apply_deltas(d)
+        except ValueError as e:
+            log.error("session journal unreadable id=%s: %s", log_id(session_id), e)
+            raise ServiceError(Code.INTERNAL, f"state store: session journal unreadable: "
+                                              f"{e}") from None
+        core.pending = []
+        now = self.clock()
+        answers = OrderedDict(sorted((int(k), StepOutcome.from_json(v))
+                                     for k, v in rec.answers.items()))
+        s = self.store.insert(Session(session_id, rec.owner, core, created=now, last_used=now,
+                                      answers=answers, version=rec.version,
+                                      snap_version=rec.snap_version))
+        self.metrics.live_sessions.set(len(self.store))
+        log.info("session rebuilt from the journal id=%s version=%d deltas=%d in %.1f ms",
+                 log_id(session_id), rec.version, len(rec.deltas),
+                 (time.monotonic() - t0) * 1000)
+        return s
+
+    def _journal_item(self, s: Session):
+        """What to write for a session's committed change: its deltas, or every
+        `snapshot_every` versions a full snapshot (which trims the list); None if nothing
+        changed."""
+        core = s.core
+        if s.version + 1 - s.snap_version >= self.journal.snapshot_every:
+            core.take_deltas()
+            blob, snap = core.to_record(), True
+        else:
+            blob, snap = core.take_deltas(), False
+            if blob is None:
+                return None
+        answers = json.dumps({str(k): v.to_json() for k, v in s.answers.items()},
+                             separators=(",", ":"))
+        return (s.id, s.version, blob, snap, answers)
+
+    def _write_journal(self, sessions: list[Session]) -> list[ServiceError | None]:
+        """Journal each session's committed change (one pipeline); per session None, or the
+        error to answer with — its copy here is then dropped (the journal does not have what
+        it holds), so a retry rebuilds it from the journal."""
+        errs: list[ServiceError | None] = [None] * len(sessions)
+        todo = [(i, it) for i, s in enumerate(sessions)
+                if (it := self._journal_item(s)) is not None]
+        if not todo:
+            return errs
+        try:
+            res = self.journal.append([it for _, it in todo])
+        except ServiceError as e:
+            res = [e] * len(todo)
+        for (i, it), rc in zip(todo, res):
+            s = sessions[i]
+            if isinstance(rc, int) and rc > 0:
+                s.version = rc
+                if it[3]:
+                    s.snap_version = rc
+                continue
+            self.store.discard(s)
+            if rc == self.journal.GONE:
+                errs[i] = _not_found(s.id)
+            elif isinstance(rc, ServiceError):
+                errs[i] = rc
+            else:
+                log.warning("journal write refused id=%s: %s", log_id(s.id),
+                            "version moved on (another replica)" if rc == self.journal.MOVED
+                            else rc)
+                errs[i] = ServiceError(Code.UNAVAILABLE, "state store: the session changed on "
+                                       "another replica; retry", retry_after_s=0.05)
+        return errs
+
+    # ------------------------------------------------------------------ public API (cont.)
     def get_session(self, session_id: str, owner: str | None) -> dict:
-        return self.store.get(session_id, owner).summary(self.clock())
+        return self._session(session_id, owner).summary(self.clock())
 
     def close_session(self, session_id: str, owner: str | None) -> dict:
-        s = self.store.close(session_id, owner)
+        if self.journal is None:
+            s = self.store.close(session_id, owner)
+            frames = s.core.frames_seen
+        else:
+            head = self.journal.version(session_id)
+            if head is None or head[1] != owner:
+                raise _not_found(session_id)
+            s = self.store.peek(session_id)
+            if s is not None and s.busy:
+                raise ServiceError(Code.ABORTED,
+                                   "session_id: a request for this session is in flight")
+            if s is not None:
+                s.closed = True
+                self.store.discard(s)
+            self.journal.close(session_id)            # gone for every replica
+            frames = s.core.frames_seen if s is not None else -1
         self.metrics.live_sessions.set(len(self.store))
-        log.info("session closed id=%s frames=%d", log_id(s.id), s.core.frames_seen)
-        return {"session_id": s.id, "closed": True}
+        log.info("session closed id=%s frames=%d", log_id(session_id), frames)
+        return {"session_id": session_id, "closed": True}
 
     def _text_op(self, session_id: str, owner: str | None, kind: str, raw) -> dict:
-        sess = self.store.acquire(session_id, owner)
+        sess = self._session(session_id, owner, acquire=True)
         try:
             base = sess.core.text_length if kind == "notice" else 0
             text = self._text(raw, kind, base)
             self._submit(_TextJob(sess, kind, text)).result()
+            if self.journal is not None:
+                err = self._write_journal([sess])[0]
+                if err is not None:
+                    raise err
         finally:
             self.store.release(sess)
         log.info("session %s id=%s text=%r", kind, log_id(sess.id), text.text)
@@ -290,10 +454,17 @@ class Engine:
         """Validate and enqueue one frame; the future resolves to a StepOutcome (or raises a
         ServiceError). Every rejection here happens before the session is touched."""
         received = self.clock()
-        sess = self.store.acquire(session_id, owner)
+        sess = self._session(session_id, owner, acquire=True)
         try:
             core = sess.core
             if inp.frame_index <= core.last_frame_index:
+                prev = sess.answers.get(inp.frame_index)
+                if prev is not None:
+                    # a retry of a step already applied: its answer again, nothing re-run
+                    self.store.release(sess)
+                    done: Future = Future()
+                    done.set_result(prev)
+                    return done
                 raise ServiceError(Code.FAILED_PRECONDITION,
                                    f"frame_index: {inp.frame_index} is not greater than the last "
                                    f"frame index {core.last_frame_index}", field="frame_index")
@@ -434,6 +605,7 @@ class Engine:
         model_ms = (done - start) * 1000
         self.metrics.batch_size.observe(len(live))
         self.metrics.model_ms.observe(model_ms)
+        answered: list[tuple[_StepJob, StepOutcome]] = []
         for j, r in zip(live, results):
             s = j.session
             if not r.ok:              # nothing of this frame was committed; batch-mates were
@@ -455,7 +627,18 @@ class Engine:
             log.debug("step session=%s frame=%d kept=%d steer=%.3f throttle=%.3f brake=%d "
                       "batch=%d queue_ms=%.1f model_ms=%.1f", log_id(s.id), j.frame_index,
                       r.kept_tokens, c.steer, c.throttle, c.brake, len(live), queue_ms, model_ms)
-            j.future.set_result(out)
+            s.answers[j.frame_index] = out
+            while len(s.answers) > KEEP_ANSWERS:
+                s.answers.popitem(last=False)
+            answered.append((j, out))
+        # the journal has each change before its answer goes out
+        errs = (self._write_journal([j.session for j, _ in answered]) if self.journal
+                else [None] * len(answered))
+        for (j, out), err in zip(answered, errs):
+            if err is None:
+                j.future.set_result(out)
+            else:
+                j.future.set_exception(err)
 
 
 def model_info(engine: Engine) -> dict:

@@ -6,6 +6,10 @@ everything the model needs (caches, memory bank, controller, texts, window / str
 counters) and which only the model changes (inside the engine's worker). Transports read
 summaries. `busy` enforces one step (or text change) in flight per session: a second one is
 rejected with ABORTED rather than interleaved.
+
+With a journal (service/journal.py) this store is a cache of the sessions in Redis: the
+engine inserts sessions it rebuilt (`insert`, outside the limit, which Redis then enforces
+fleet-wide) and discards a copy it no longer trusts (`discard`).
 """
 from __future__ import annotations
 
@@ -14,7 +18,8 @@ import hmac
 import secrets
 import threading
 import time
-from dataclasses import dataclass
+from collections import OrderedDict
+from dataclasses import dataclass, field
 
 from vldrive.session import DriveSession
 
@@ -48,6 +53,10 @@ class Session:
     last_used: float = 0.0
     busy: bool = False                       # an operation is in flight
     closed: bool = False
+    # the last few answers by frame index: a retried step gets its answer again (engine.step)
+    answers: OrderedDict = field(default_factory=OrderedDict)
+    version: int = 0                         # journal version this copy is at (with a journal)
+    snap_version: int = 0                    # the journal's snapshot version
 
     def summary(self, now: float) -> dict:
         c = self.core
@@ -153,6 +162,33 @@ class SessionStore:
             s.closed = True
             self._sessions.pop(s.id, None)
             return s
+
+    def peek(self, session_id: str) -> Session | None:
+        """The local entry, no owner / TTL check (the journal path checks both itself)."""
+        with self._lock:
+            return self._sessions.get(session_id)
+
+    def insert(self, s: Session) -> Session:
+        """Put a rebuilt session in (replacing an idle older copy); the one now held."""
+        with self._lock:
+            old = self._sessions.get(s.id)
+            if old is not None and old.busy:
+                raise ServiceError(Code.ABORTED,
+                                   "session_id: another request for this session is in flight")
+            if old is not None:
+                old.closed = True
+            self._sessions[s.id] = s
+            return s
+
+    def discard(self, s: Session) -> None:
+        """Forget this copy (if it is still the one held): the journal has the session."""
+        with self._lock:
+            if self._sessions.get(s.id) is s:
+                del self._sessions[s.id]
+
+    def touch(self, s: Session) -> None:
+        with self._lock:
+            s.last_used = self.clock()
 
     def all(self) -> list[Session]:
         with self._lock:

@@ -44,6 +44,11 @@ class ServerSettings:
     seed: int = 0                        # random init of a preset without checkpoint
     log_level: str = "info"
     drain_timeout_s: float = 20.0
+    # the session journal: redis://host:port/db. Unset: sessions live in this process only.
+    # Set: every committed change is written there before its answer, and any replica sharing
+    # the store rebuilds a session it does not hold (README: sessions that survive a replica)
+    state_store: str | None = None
+    state_snapshot_every: int = 32       # journal: a full snapshot every N versions, deltas between
 
     def resolved_workers(self) -> int:
         return self.workers if self.workers > 0 else (os.cpu_count() or 1)
@@ -95,6 +100,14 @@ class ServerSettings:
         for name in ("session_ttl_s", "deadline_ms"):
             if getattr(self, name) <= 0:
                 raise ValueError(f"{name}: must be > 0, got {getattr(self, name)}")
+        if self.state_store is not None and self.state_store != "" and \
+                not self.state_store.startswith(("redis://", "rediss://", "unix://")):
+            raise ValueError(f"state_store: must be a redis://host:port/db URL, got "
+                             f"{self.state_store!r}")
+        if self.state_store == "":
+            self.state_store = None
+        if self.state_snapshot_every < 1:
+            raise ValueError(f"state_snapshot_every: must be >= 1, got {self.state_snapshot_every}")
         if self.max_wait_ms < 0:
             raise ValueError(f"max_wait_ms: must be >= 0, got {self.max_wait_ms}")
         return self

@@ -26,8 +26,11 @@ def code(excinfo):
 
 
 def test_session_keeps_only_bookkeeping_and_the_core():
+    # answers: the service's replies kept for retried steps; version / snap_version: where the
+    # journal is (issue 12) — bookkeeping, the model state stays in the core
     assert set(Session.__dataclass_fields__) == {"id", "owner", "core", "created", "last_used",
-                                                 "busy", "closed"}
+                                                 "busy", "closed", "answers", "version",
+                                                 "snap_version"}
 
 
 def test_add_get_limit_and_owner():

@@ -357,6 +357,8 @@ def _unpack(data: bytes, what: str, device) -> tuple[dict, dict[str, torch.Tenso
                 tensors = {k: v.to(device) for k, v in tensors.items()}
     except (KeyError, ValueError, SafetensorError) as e:
         raise ValueError(f"{what}: not a session {what}: {e}") from None
+    if (what == "deltas") != ("deltas" in meta):
+        raise ValueError(f"{what}: not a session {what} (a {'snapshot' if what == 'deltas' else 'delta list'})")
     if meta.get("record") != RECORD_VERSION:
         raise ValueError(f"{what}: record version {meta.get('record')!r}, "
                          f"this build reads {RECORD_VERSION}")
