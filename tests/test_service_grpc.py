@@ -81,7 +81,7 @@ def test_grpc_status_codes(stack):
     sid = stub.CreateSession(pb.CreateSessionRequest(instruction=INSTR.encode())).session_id
     stub.Step(proto_step(3, session_id=sid))
     with pytest.raises(grpc.RpcError) as e:
-        stub.Step(proto_step(3, session_id=sid))
+        stub.Step(proto_step(2, session_id=sid))           # older than the last, never applied
     assert e.value.code() == grpc.StatusCode.FAILED_PRECONDITION
     bad = proto_step(4, session_id=sid)
     del bad.cameras["rear"]
@@ -110,13 +110,14 @@ def test_drive_stream_reports_bad_frames_in_band_and_goes_on(stack):
 
     def frames():
         yield proto_step(0, session_id=sid)
-        yield proto_step(0)                           # repeated index
+        yield proto_step(0)                           # repeated index: answered again
         bad = proto_step(1)
         bad.lidar = b"x" * 13
         yield bad
         yield proto_step(1)
     out = list(stub.Drive(frames()))
-    assert [o.error.code for o in out] == ["", "FAILED_PRECONDITION", "INVALID_ARGUMENT", ""]
+    assert [o.error.code for o in out] == ["", "", "INVALID_ARGUMENT", ""]
+    assert out[1] == out[0]                           # the same answer, not a second step
     assert out[2].error.message == "lidar: 13 bytes is not a multiple of 16 (float32 x, y, z, intensity)"
     assert out[2].error.field == "lidar"
     assert [o.frame_index for o in out] == [0, 0, 1, 1]

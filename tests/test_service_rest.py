@@ -277,8 +277,11 @@ def test_unknown_session_404(client):
 
 def test_frame_index_must_increase_409(client):
     sid = open_session(client)
-    client.post(f"/v1/sessions/{sid}/steps", json=json_step(5))
-    for t in (5, 4):
+    first = client.post(f"/v1/sessions/{sid}/steps", json=json_step(5)).json()
+    # a retry of the frame index just applied is answered again (idempotent), not re-run
+    again = client.post(f"/v1/sessions/{sid}/steps", json=json_step(5))
+    assert again.status_code == 200 and again.json() == first
+    for t in (4, 0):                     # never applied: older than the last frame
         r = client.post(f"/v1/sessions/{sid}/steps", json=json_step(t))
         _err(r, 409, "FAILED_PRECONDITION",
              f"frame_index: {t} is not greater than the last frame index 5")

@@ -224,15 +224,15 @@ def test_typed_errors(stack, kind):
             c.get_session("nope")
 
         sid = c.create_session(INSTR).session_id
-        c.step(sid, 0, FRAMES[0])
+        c.step(sid, 1, FRAMES[0])
         with pytest.raises(FailedPrecondition) as e:
-            c.step(sid, 0, FRAMES[1])
+            c.step(sid, 0, FRAMES[1])                 # older, never applied (1 is answered again)
         assert e.value.field == "frame_index"
-        assert e.value.message == "frame_index: 0 is not greater than the last frame index 0"
+        assert e.value.message == "frame_index: 0 is not greater than the last frame index 1"
         assert e.value.http_status == (409 if rest else None)
 
         with pytest.raises(InvalidArgument) as e:
-            c.step(sid, 1, frame(1, speed=-2.0))
+            c.step(sid, 2, frame(1, speed=-2.0))
         assert isinstance(e.value, VLDriveError) and e.value.code == "INVALID_ARGUMENT"
         assert e.value.field == "speed"
         assert e.value.message == "speed: must be >= 0, got -2.0"
@@ -241,14 +241,14 @@ def test_typed_errors(stack, kind):
         bad = Frame(cameras={k: v for k, v in FRAMES[1].cameras.items() if k != "rear"},
                     lidar=FRAMES[1].lidar, speed=3.0)
         with pytest.raises(InvalidArgument) as e:
-            c.step(sid, 1, bad)
+            c.step(sid, 2, bad)
         assert e.value.field == "cameras.rear"
         with pytest.raises(InvalidArgument) as e:
             c.set_instruction(sid, "")
         assert e.value.field == "instruction"
         # rejected requests left the session as it was
         s = c.get_session(sid)
-        assert (s.frames_seen, s.last_frame_index, s.instruction) == (1, 0, INSTR)
+        assert (s.frames_seen, s.last_frame_index, s.instruction) == (1, 1, INSTR)
         s = c.add_notice(sid, NOTICE)
         assert s.notices == [NOTICE]
         assert c.set_instruction(sid, INSTR2).instruction == INSTR2
@@ -319,18 +319,18 @@ def test_drive_stream_raises_for_a_bad_frame_and_goes_on(stack):
     with client_for(stack, "grpc") as c:
         sid = c.create_session(INSTR).session_id
         with c.drive(sid) as d:
-            assert d.send(0, FRAMES[0]).frame_index == 0
+            assert d.send(1, FRAMES[0]).frame_index == 1
             with pytest.raises(FailedPrecondition) as e:
-                d.send(0, FRAMES[1])
+                d.send(0, FRAMES[1])                  # older, never applied
             assert e.value.field == "frame_index"
             with pytest.raises(InvalidArgument) as e:
-                d.send(1, Frame(FRAMES[1].cameras, b"x" * 13, 3.0))
+                d.send(2, Frame(FRAMES[1].cameras, b"x" * 13, 3.0))
             assert (e.value.field, e.value.message) == (
                 "lidar", "lidar: 13 bytes is not a multiple of 16 (float32 x, y, z, intensity)")
             with pytest.raises(InvalidArgument) as e:
-                d.send(1, frame(1, speed=-2.0))
+                d.send(2, frame(1, speed=-2.0))
             assert (e.value.field, e.value.message) == ("speed", "speed: must be >= 0, got -2.0")
-            assert d.send(1, FRAMES[1]).frame_index == 1
+            assert d.send(2, FRAMES[1]).frame_index == 2
         assert c.get_session(sid).frames_seen == 2
         # an unknown session ends the stream: the error sticks
         d = c.drive("missing")

@@ -208,7 +208,8 @@ def test_step_fast_gives_the_sdks_results_and_errors(transport, rest_url, grpc_u
         prefix = _sensors(loop.run_until_complete(c.model_info()).sensor_spec)
         sid = loop.run_until_complete(c.create_session("Turn left.")).session_id
         lanes = (0, None) if transport == "rest" else (None,)
-        k = 0
+        k = 10                           # frame 0 is never applied: a stale index (a retried
+        #                                  applied one would be answered again)
         for lane in lanes:
             r = loop.run_until_complete(c.step_fast(sid, (prefix, _header(sid, k)), lane=lane))
             assert isinstance(r, StepResult) and r.session_id == sid and r.frame_index == k
