@@ -35,6 +35,14 @@ re-target it cheaply (no re-encoding of the sensors), and `step_raw` / `step_msg
 load generator's path: the body in pieces, over REST on a keep-alive HTTP/1.1 connection per
 lane (vehicle), or gRPC.
 
+Fleets (issue 12): every request for a session carries its id in `x-session-id` (REST: a
+header; gRPC: metadata), so a proxy can hash on it. A step that meets UNAVAILABLE (a
+connection refused / broken, a replica going away, a 503) is retried with the same frame index
+— the server answers an already applied index with the answer it gave, so a retry is never a
+second application — up to `retries` times (default 3) with exponential backoff from
+`retry_backoff_s`; `retries=0` turns it off. The Drive stream is not retried (a broken stream
+is the caller's to reopen).
+
 No torch anywhere: this module needs numpy, pillow, httpx, grpcio and the generated `wire.v1`
 stubs only.
 """
@@ -524,18 +532,21 @@ class _RestCodec:
             {"content-type": JSON})
 
     def get(self, session_id):
-        return "GET", f"/v1/sessions/{session_id}", None, self._accept()
+        return ("GET", f"/v1/sessions/{session_id}", None,
+                _sid_headers(self._accept(), session_id))
 
     def delete(self, session_id):
-        return "DELETE", f"/v1/sessions/{session_id}", None, self._accept()
+        return ("DELETE", f"/v1/sessions/{session_id}", None,
+                _sid_headers(self._accept(), session_id))
 
     def text(self, session_id, kind, text):
         path = f"/v1/sessions/{session_id}/{kind}"
         if self.proto:
             cls = pb.SetInstructionRequest if kind == "instruction" else pb.AddNoticeRequest
             return ("POST", path, _session_body(cls, session_id, kind, text).SerializeToString(),
-                    {"content-type": PROTO})
-        return "POST", path, json.dumps({kind: _text(text)}).encode(), {"content-type": JSON}
+                    {"content-type": PROTO, SESSION_HEADER: session_id})
+        return ("POST", path, json.dumps({kind: _text(text)}).encode(),
+                {"content-type": JSON, SESSION_HEADER: session_id})
 
     def step(self, session_id, frame_index, frame, instruction, notice, deadline_ms):
         if self.proto:
@@ -548,7 +559,7 @@ class _RestCodec:
 
     def step_raw(self, session_id, body, content_type):
         return ("POST", f"/v1/sessions/{session_id}/steps", bytes(body),
-                {"content-type": content_type})
+                {"content-type": content_type, SESSION_HEADER: session_id})
 
     def _accept(self):
         return {"accept": PROTO} if self.proto else {"accept": JSON}
@@ -569,6 +580,18 @@ def _http_limits(max_connections: int) -> httpx.Limits:
                         max_keepalive_connections=max_connections)
 
 
+SESSION_HEADER = "x-session-id"      # the proxy's hash key (REST header, gRPC metadata)
+
+
+def _sid_headers(headers: dict, session_id: str) -> dict:
+    return {**headers, SESSION_HEADER: session_id}
+
+
+def _retry_delays(retries: int, backoff_s: float):
+    """The waits before each retry: backoff, ×2 each time, capped at 2 s."""
+    return [min(2.0, backoff_s * 2 ** i) for i in range(max(0, retries))]
+
+
 def _headers(api_key: str | None) -> dict:
     h = {"user-agent": "vldrive-sim/1"}
     if api_key:
@@ -587,8 +610,13 @@ class Client:
 
     def __init__(self, url: str, transport: str = "rest", api_key: str | None = None,
                  timeout: float | None = 30.0, body: str = "proto", image_format: str = "jpeg",
-                 *, max_connections: int = 100, grpc_options: list | None = None):
+                 *, max_connections: int = 100, grpc_options: list | None = None,
+                 retries: int = 3, retry_backoff_s: float = 0.1):
         _check(transport, body, image_format)
+        if retries < 0 or retry_backoff_s < 0:
+            raise ValueError(f"retries / retry_backoff_s: must be >= 0, got {retries} / "
+                             f"{retry_backoff_s}")
+        self.retries, self.retry_backoff_s = retries, retry_backoff_s
         self.url, self.transport, self.timeout = url, transport, timeout
         self.body, self.image_format = body, image_format
         self._md = (("authorization", f"Bearer {api_key}"),) if api_key else None
@@ -620,11 +648,25 @@ class Client:
             raise _from_httpx_exc(e, self.timeout) from e
         return _RestCodec.parse(resp, msg_cls, from_pb)
 
-    def _rpc(self, fn, request):
+    def _md_for(self, session_id: str | None):
+        if not session_id:
+            return self._md
+        return (*(self._md or ()), (SESSION_HEADER, session_id))
+
+    def _rpc(self, fn, request, session_id: str | None = None):
         try:
-            return fn(request, timeout=self.timeout, metadata=self._md)
+            return fn(request, timeout=self.timeout, metadata=self._md_for(session_id))
         except grpc.RpcError as e:
             raise _from_grpc(e) from None
+
+    def _retrying(self, call):
+        """call() again on UNAVAILABLE (same request: the same frame index), `retries` times."""
+        for wait in _retry_delays(self.retries, self.retry_backoff_s):
+            try:
+                return call()
+            except Unavailable as e:
+                time.sleep(max(wait, e.retry_after_s or 0.0))
+        return call()
 
     # -- API
     def model_info(self) -> ModelInfo:
@@ -646,13 +688,13 @@ class Client:
         if self._http is not None:
             return self._send(self._rest.get(session_id), pb.Session, SessionInfo.from_pb)
         return SessionInfo.from_pb(self._rpc(self._stub.GetSession,
-                                             pb.SessionRef(session_id=session_id)))
+                                             pb.SessionRef(session_id=session_id), session_id))
 
     def close_session(self, session_id: str) -> None:
         if self._http is not None:
             self._send(self._rest.delete(session_id), pb.CloseSessionResponse, lambda m: None)
         else:
-            self._rpc(self._stub.CloseSession, pb.SessionRef(session_id=session_id))
+            self._rpc(self._stub.CloseSession, pb.SessionRef(session_id=session_id), session_id)
 
     def set_instruction(self, session_id: str, text) -> SessionInfo:
         return self._text_op(session_id, "instruction", text)
@@ -666,16 +708,16 @@ class Client:
                               SessionInfo.from_pb)
         if kind == "instruction":
             return SessionInfo.from_pb(self._rpc(self._stub.SetInstruction, _session_body(
-                pb.SetInstructionRequest, session_id, kind, text)))
+                pb.SetInstructionRequest, session_id, kind, text), session_id))
         return SessionInfo.from_pb(self._rpc(self._stub.AddNotice, _session_body(
-            pb.AddNoticeRequest, session_id, kind, text)))
+            pb.AddNoticeRequest, session_id, kind, text), session_id))
 
     def step(self, session_id: str, frame_index: int, frame: Frame, instruction: str | None = None,
              notice: str | None = None, deadline_ms: float = 0.0) -> StepResult:
         if self._http is not None:
-            return self._send(self._rest.step(session_id, frame_index, frame, instruction, notice,
-                                              deadline_ms),
-                              pb.StepResponse, StepResult.from_pb)
+            req = self._rest.step(session_id, frame_index, frame, instruction, notice,
+                                  deadline_ms)
+            return self._retrying(lambda: self._send(req, pb.StepResponse, StepResult.from_pb))
         return self.step_msg(step_request(session_id, frame_index, frame, instruction, notice,
                                           deadline_ms, self.image_format))
 
@@ -683,11 +725,11 @@ class Client:
         """Send a pre-serialised step body (REST: as is, to this session's URL; gRPC: only
         `x-protobuf`, with `session_id` patched in)."""
         if self._http is not None:
-            return self._send(self._rest.step_raw(session_id, body, content_type),
-                              pb.StepResponse, StepResult.from_pb)
+            req = self._rest.step_raw(session_id, body, content_type)
+            return self._retrying(lambda: self._send(req, pb.StepResponse, StepResult.from_pb))
         if not content_type.startswith(PROTO):
             raise ValueError(f"step_raw over gRPC takes {PROTO} bodies, got {content_type!r}")
-        return self.step_msg(patch_step_proto(body, session_id))
+        return self._step_grpc(patch_step_proto(body, session_id), session_id)
 
     def step_msg(self, msg, session_id: str | None = None) -> StepResult:
         """Send a StepRequest (message or serialised bytes). REST: to `session_id`, else the
@@ -700,7 +742,14 @@ class Client:
             return self.step_raw(session_id or msg.session_id, msg.SerializeToString(), PROTO)
         if session_id is not None:
             msg = patch_step_proto(_ser(msg), session_id)
-        return StepResult.from_pb(self._rpc(self._step_call, msg))
+        return self._step_grpc(msg, session_id)
+
+    def _step_grpc(self, msg, session_id: str | None) -> StepResult:
+        if session_id is None:
+            session_id = (msg.session_id if not isinstance(msg, (bytes, bytearray))
+                          else pb.StepRequest.FromString(msg).session_id)
+        return StepResult.from_pb(self._retrying(
+            lambda: self._rpc(self._step_call, msg, session_id)))
 
     def drive(self, session_id: str) -> "DriveStream":
         """A gRPC Drive stream for one session (gRPC transport only)."""
@@ -797,7 +846,8 @@ class DriveStream:
         self._failed: VLDriveError | None = None
         self._timed_out = False
         self._closed = False
-        self._call = client._drive_call(self._requests(self._q), metadata=client._md)
+        self._call = client._drive_call(self._requests(self._q),
+                                        metadata=client._md_for(session_id))
 
     @staticmethod
     def _requests(q: "queue.Queue"):
@@ -902,8 +952,13 @@ class AsyncClient:
 
     def __init__(self, url: str, transport: str = "rest", api_key: str | None = None,
                  timeout: float | None = 30.0, body: str = "proto", image_format: str = "jpeg",
-                 *, max_connections: int = 100, grpc_options: list | None = None):
+                 *, max_connections: int = 100, grpc_options: list | None = None,
+                 retries: int = 3, retry_backoff_s: float = 0.1):
         _check(transport, body, image_format)
+        if retries < 0 or retry_backoff_s < 0:
+            raise ValueError(f"retries / retry_backoff_s: must be >= 0, got {retries} / "
+                             f"{retry_backoff_s}")
+        self.retries, self.retry_backoff_s = retries, retry_backoff_s
         self.url, self.transport, self.timeout = url, transport, timeout
         self.body, self.image_format = body, image_format
         self._md = (("authorization", f"Bearer {api_key}"),) if api_key else None
@@ -938,13 +993,24 @@ class AsyncClient:
             raise _from_httpx_exc(e, self.timeout) from e
         return _RestCodec.parse(resp, msg_cls, from_pb)
 
-    async def _rpc(self, name: str, request):
+    _md_for = Client._md_for
+
+    async def _rpc(self, name: str, request, session_id: str | None = None):
         stub = self._grpc()
         fn = self._step_call if name == "Step" else getattr(stub, name)
         try:
-            return await fn(request, timeout=self.timeout, metadata=self._md)
+            return await fn(request, timeout=self.timeout, metadata=self._md_for(session_id))
         except grpc.RpcError as e:
             raise _from_grpc(e) from None
+
+    async def _retrying(self, call):
+        """await call() again on UNAVAILABLE (the same request), `retries` times."""
+        for wait in _retry_delays(self.retries, self.retry_backoff_s):
+            try:
+                return await call()
+            except Unavailable as e:
+                await asyncio.sleep(max(wait, e.retry_after_s or 0.0))
+        return await call()
 
     async def model_info(self) -> ModelInfo:
         if self._http is not None:
@@ -965,14 +1031,15 @@ class AsyncClient:
         if self._http is not None:
             return await self._send(self._rest.get(session_id), pb.Session, SessionInfo.from_pb)
         return SessionInfo.from_pb(await self._rpc("GetSession",
-                                                   pb.SessionRef(session_id=session_id)))
+                                                   pb.SessionRef(session_id=session_id),
+                                                   session_id))
 
     async def close_session(self, session_id: str) -> None:
         if self._http is not None:
             await self._send(self._rest.delete(session_id), pb.CloseSessionResponse,
                              lambda m: None)
         else:
-            await self._rpc("CloseSession", pb.SessionRef(session_id=session_id))
+            await self._rpc("CloseSession", pb.SessionRef(session_id=session_id), session_id)
 
     async def set_instruction(self, session_id: str, text) -> SessionInfo:
         return await self._text_op(session_id, "instruction", text)
@@ -986,28 +1053,30 @@ class AsyncClient:
                                     SessionInfo.from_pb)
         if kind == "instruction":
             return SessionInfo.from_pb(await self._rpc("SetInstruction", _session_body(
-                pb.SetInstructionRequest, session_id, kind, text)))
+                pb.SetInstructionRequest, session_id, kind, text), session_id))
         return SessionInfo.from_pb(await self._rpc("AddNotice", _session_body(
-            pb.AddNoticeRequest, session_id, kind, text)))
+            pb.AddNoticeRequest, session_id, kind, text), session_id))
 
     async def step(self, session_id: str, frame_index: int, frame: Frame,
                    instruction: str | None = None, notice: str | None = None,
                    deadline_ms: float = 0.0) -> StepResult:
         if self._http is not None:
-            return await self._send(self._rest.step(session_id, frame_index, frame, instruction,
-                                                    notice, deadline_ms),
-                                    pb.StepResponse, StepResult.from_pb)
+            req = self._rest.step(session_id, frame_index, frame, instruction, notice,
+                                  deadline_ms)
+            return await self._retrying(
+                lambda: self._send(req, pb.StepResponse, StepResult.from_pb))
         return await self.step_msg(step_request(session_id, frame_index, frame, instruction,
                                                 notice, deadline_ms, self.image_format))
 
     async def step_raw(self, session_id: str, body: bytes,
                        content_type: str = PROTO) -> StepResult:
         if self._http is not None:
-            return await self._send(self._rest.step_raw(session_id, body, content_type),
-                                    pb.StepResponse, StepResult.from_pb)
+            req = self._rest.step_raw(session_id, body, content_type)
+            return await self._retrying(
+                lambda: self._send(req, pb.StepResponse, StepResult.from_pb))
         if not content_type.startswith(PROTO):
             raise ValueError(f"step_raw over gRPC takes {PROTO} bodies, got {content_type!r}")
-        return await self.step_msg(patch_step_proto(body, session_id))
+        return await self._step_grpc(patch_step_proto(body, session_id), session_id)
 
     async def step_msg(self, msg, session_id: str | None = None) -> StepResult:
         if self._http is not None:
@@ -1019,7 +1088,14 @@ class AsyncClient:
                                        PROTO)
         if session_id is not None:
             msg = patch_step_proto(_ser(msg), session_id)
-        return StepResult.from_pb(await self._rpc("Step", msg))
+        return await self._step_grpc(msg, session_id)
+
+    async def _step_grpc(self, msg, session_id: str | None) -> StepResult:
+        if session_id is None:
+            session_id = (msg.session_id if not isinstance(msg, (bytes, bytearray))
+                          else pb.StepRequest.FromString(msg).session_id)
+        return StepResult.from_pb(await self._retrying(
+            lambda: self._rpc("Step", msg, session_id)))
 
     async def drive(self, session_id: str) -> "AsyncDriveStream":
         if self.transport != "grpc":
@@ -1072,14 +1148,19 @@ class AsyncClient:
         parts = ((body,) if isinstance(body, (bytes, bytearray, memoryview))
                  else tuple(body))
         if self._http is None:
-            return await self.step_msg(b"".join((*parts, patch_step_proto(b"", session_id))))
+            return await self._step_grpc(b"".join((*parts, patch_step_proto(b"", session_id))),
+                                         session_id)
         conn = self._lane(lane)
         if conn is None:
             return await self.step_raw(session_id, b"".join(parts), PROTO)
+        return await self._retrying(lambda: self._step_lane(conn, session_id, parts, lane))
+
+    async def _step_lane(self, conn, session_id, parts, lane) -> StepResult:
         try:
             async with asyncio.timeout(self.timeout):
                 status, headers, data = await conn.request(
-                    "POST", f"/v1/sessions/{session_id}/steps", parts, PROTO, PROTO)
+                    "POST", f"/v1/sessions/{session_id}/steps", parts, PROTO, PROTO,
+                    session_id)
         except TimeoutError:
             raise DeadlineExceeded(f"client: no answer within {self.timeout} s "
                                    f"(lane {lane!r})") from None
@@ -1118,7 +1199,7 @@ class AsyncDriveStream:
     def __init__(self, client: AsyncClient, session_id: str):
         self.session_id = session_id
         self._timeout = client.timeout
-        self._call = client._drive_call(metadata=client._md)
+        self._call = client._drive_call(metadata=client._md_for(session_id))
         self._lock = asyncio.Lock()
         self._first = True
         self._failed: VLDriveError | None = None
@@ -1241,7 +1322,8 @@ class _Http1Conn:
         self.r = self.w = None
 
     async def request(self, method: str, path: str, parts=(), ctype: str | None = None,
-                      accept: str | None = None) -> tuple[int, dict, bytes]:
+                      accept: str | None = None,
+                      session_id: str | None = None) -> tuple[int, dict, bytes]:
         for attempt in (0, 1):
             fresh = self.w is None or self.w.is_closing()
             try:
@@ -1256,6 +1338,8 @@ class _Http1Conn:
                     head += f"Content-Type: {ctype}\r\n"
                 if accept:
                     head += f"Accept: {accept}\r\n"
+                if session_id:
+                    head += f"{SESSION_HEADER}: {session_id}\r\n"
                 self.w.write(head.encode("latin-1") + self.extra + b"\r\n")
                 for p in parts:
                     if p:
