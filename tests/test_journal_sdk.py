@@ -54,7 +54,15 @@ def test_sdk_step_retries_through_a_replica_restart(redis_server, transport):
             spec = c.model_info().sensor_spec
             assert spec is not None
             sid = c.create_session("Turn left at the next intersection.").session_id
+            seen = []
+            if transport == "rest":
+                c._http.event_hooks["request"] = [lambda rq: seen.append(
+                    (rq.url.path, rq.headers.get("x-session-id")))]
+            else:
+                seen.append(("md", dict(c._md_for(sid)).get("x-session-id")))
             r0 = c.step(sid, 0, frame(0))
+            c.get_session(sid)
+            assert seen and all(h == sid for _, h in seen)     # the proxy's hash key
             proc.send_signal(signal.SIGKILL)                 # the replica dies
             proc.wait(10)
             # a new replica on the same address and Redis, up only after a while

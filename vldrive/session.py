@@ -358,7 +358,8 @@ def _unpack(data: bytes, what: str, device) -> tuple[dict, dict[str, torch.Tenso
     except (KeyError, ValueError, SafetensorError) as e:
         raise ValueError(f"{what}: not a session {what}: {e}") from None
     if (what == "deltas") != ("deltas" in meta):
-        raise ValueError(f"{what}: not a session {what} (a {'snapshot' if what == 'deltas' else 'delta list'})")
+        other = "snapshot" if what == "deltas" else "delta list"
+        raise ValueError(f"{what}: not a session {what} (a {other})")
     if meta.get("record") != RECORD_VERSION:
         raise ValueError(f"{what}: record version {meta.get('record')!r}, "
                          f"this build reads {RECORD_VERSION}")
