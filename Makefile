@@ -6,7 +6,7 @@ STAMP   := $(VENV)/.installed
 
 .PHONY: setup serve test bench model eval clean
 
-$(STAMP): pyproject.toml protos/vldrive/v1/policy.proto
+$(STAMP): pyproject.toml protos/vldrive/v1/policy.proto $(wildcard protos/alpasim_grpc/v0/*.proto)
 	$(PY) -m venv $(VENV)
 	$(VPY) -m pip install -q --upgrade pip
 	# the CPU torch build lies on disk; any other spec would pull a multi-GB CUDA build
@@ -14,6 +14,8 @@ $(STAMP): pyproject.toml protos/vldrive/v1/policy.proto
 	$(VPY) -m pip install -q -e '.[test]'
 	# gRPC code generation: protos/vldrive/v1/policy.proto → wire/v1/policy_pb2*.py
 	$(VPY) -c 'from wire.v1 import generate; generate()'
+	# AlpaSim's egodriver contract: protos/alpasim_grpc/v0/*.proto → wire/egodriver/*_pb2*.py
+	$(VPY) -c 'from wire.egodriver import generate; generate()'
 	touch $(STAMP)
 
 setup: $(STAMP)

@@ -18,7 +18,7 @@ case "$role" in
   server)
     extras=server
     # what `vldrive serve` needs at run time, imported from the installed packages
-    modules="apps.cli service.server service.rest service.grpc_server vldrive.model wire.errors wire.v1.policy_pb2 wire.v1.policy_pb2_grpc"
+    modules="apps.cli service.server service.rest service.grpc_server service.egodriver vldrive.model wire.errors wire.v1.policy_pb2 wire.v1.policy_pb2_grpc wire.egodriver.egodriver_pb2_grpc"
     ;;
   client)
     extras=sim
@@ -47,6 +47,10 @@ python -m pip install ".[$extras]"
 python -c 'from wire.v1 import generate; generate()'
 test -f wire/v1/policy_pb2.py
 test -f wire/v1/policy_pb2_grpc.py
+#    and AlpaSim's egodriver contract, protos/alpasim_grpc/v0/*.proto -> wire/egodriver/*_pb2*.py
+python -c 'from wire.egodriver import generate; generate()'
+test -f wire/egodriver/egodriver_pb2.py
+test -f wire/egodriver/egodriver_pb2_grpc.py
 
 # 3. The project again, non-editable, now with the generated code; the environment must be
 #    consistent, and what the entry point needs must import from the installed packages (from

@@ -134,10 +134,14 @@ def build_server(engine: Engine, address: str, max_workers: int = 64) -> tuple[g
                          options=[("grpc.max_receive_message_length", limit),
                                   ("grpc.max_send_message_length", 16 * 1024 * 1024)])
     pb_grpc.add_PolicyServicer_to_server(PolicyServicer(engine), server)
+    # AlpaSim's egodriver contract on the same port and engine (imported here: it builds on
+    # this module's servicer)
+    from . import egodriver
+    egodriver.add_to_server(engine, server)
     hs = health.HealthServicer()
     health_pb2_grpc.add_HealthServicer_to_server(hs, server)
-    names = (pb.DESCRIPTOR.services_by_name["Policy"].full_name, health.SERVICE_NAME,
-             reflection.SERVICE_NAME)
+    names = (pb.DESCRIPTOR.services_by_name["Policy"].full_name, egodriver.SERVICE,
+             health.SERVICE_NAME, reflection.SERVICE_NAME)
     reflection.enable_server_reflection(names, server)
     port = server.add_insecure_port(address)
     hs.set(SERVICE, health_pb2.HealthCheckResponse.NOT_SERVING)
