@@ -40,7 +40,7 @@ How the runtime's world becomes the model's frame
   ``time_now_us``, then one pose per waypoint at ``time_now_us + k · 0.5 s``, each heading along
   the step that reaches it (the previous heading where a step is shorter than 1 cm).
   ``debug_info.unstructured_debug_info``: JSON with the controls, kept tokens, end
-  probability, frame index and the instruction in force. ``terminate_session`` stays false
+  probability, frame index, the instruction in force and the raw LMDrive waypoints. ``terminate_session`` stays false
   (the runtime owns the episode; the model's end signal is in the debug info).
 * ``submit_recording_ground_truth`` is accepted and ignored; ``get_version`` names the model and
   answers the contract revision (2) in its initial metadata, as carla-driver-interface expects.
@@ -299,7 +299,7 @@ class EgodriverServicer(egodriver_pb2_grpc.EgodriverServiceServicer):
             self._purge()
             with self._lock:
                 if uuid in self._rollouts:
-                    raise ServiceError(Code.ALREADY_EXISTS, "session_uuid: already started",
+                    raise ServiceError(Code.FAILED_PRECONDITION, "session_uuid: already started",
                                        field="session_uuid")
                 # reserve the uuid while the engine creates the session
                 self._rollouts[uuid] = None          # type: ignore[assignment]
@@ -449,7 +449,8 @@ class EgodriverServicer(egodriver_pb2_grpc.EgodriverServiceServicer):
                 "kept_tokens": out.kept_tokens, "end_probability": out.end_probability,
                 "end_fired": out.end_fired, "frame_index": out.frame_index,
                 "speed_mps": frame.speed, "instruction": r.instruction,
-                "batch_size": out.batch_size, "total_ms": out.total_ms}).encode()
+                "batch_size": out.batch_size, "total_ms": out.total_ms,
+                "waypoints": [list(w) for w in out.waypoints]}).encode()
             return resp
         return self._call("drive", context, run)
 
