@@ -74,6 +74,7 @@ def test_readme_map_matches_the_tree():
     for pkg in PACKAGES:
         for f in sorted((ROOT / pkg).rglob("*.py")):
             rel = f.relative_to(ROOT).as_posix()
-            if f.name == "__init__.py" or "/v1/" in rel:
+            # generated stubs (wire/v1/, wire/egodriver/) are named by their directory
+            if f.name == "__init__.py" or "/v1/" in rel or rel.startswith("wire/egodriver/"):
                 continue
             assert rel in named, f"{rel} is missing from the README's map"
