@@ -7,6 +7,16 @@
 #                                             # the same, stopping when the load test ends
 #   docker-compose ... (v1.28+) works the same
 #
+# The fleet (README "Fleet"): HAProxy in front of three replicas sharing a Redis session journal,
+# so a session survives the replica it lives on. Name the services (naming one also starts what
+# it depends on) so that the single `server` above is not started beside them:
+#   docker compose --profile fleet up proxy   # proxy (REST :8080, gRPC :50052) + 3 replicas + redis
+#   docker compose --profile fleet-loadtest up --abort-on-container-exit \
+#       --exit-code-from fleet-loadtest fleet-loadtest   # the same + a load test through the proxy
+# The proxy's configuration is deploy/haproxy.cfg, rendered from deploy/haproxy.cfg.template by
+# `python -m deploy.fleet haproxy-config -o deploy/haproxy.cfg` (the template the on-host fleet,
+# deploy/fleet.py, uses too; tests/test_fleet.py checks the two agree).
+#
 # No top-level `version:` key: Compose v2 treats it as obsolete (and warns), and docker-compose
 # v1 >= 1.27 reads a file without it as the Compose Specification, the same schema it uses for
 # any "2.x"/"3.x" string. Profiles need v1.28+ anyway, so every client that can run this file
@@ -15,6 +25,39 @@
 #
 # Settings come from VLDRIVE_* variables: export them or put them in a `.env` file next to
 # this one; the defaults below apply otherwise.
+
+# One replica of the fleet (the server image, its own command; the journal by environment).
+x-replica: &replica
+  build:
+    context: .
+    target: server
+  image: ${VLDRIVE_IMAGE:-vldrive:latest}
+  profiles: ["fleet", "fleet-loadtest"]
+  init: true
+  expose: ["8000", "50051"]         # reached through the proxy only
+  environment:
+    VLDRIVE_PRESET: ${VLDRIVE_PRESET:-vldrive-mini}
+    VLDRIVE_DTYPE: ${VLDRIVE_DTYPE:-fp32}
+    VLDRIVE_STATE_STORE: redis://redis:6379/0
+    # three replicas share the host: one worker, one thread each unless told otherwise
+    VLDRIVE_WORKERS: ${VLDRIVE_REPLICA_WORKERS:-1}
+    VLDRIVE_THREADS: ${VLDRIVE_THREADS:-1}
+    OMP_NUM_THREADS: ${VLDRIVE_THREADS:-1}
+    MKL_NUM_THREADS: ${VLDRIVE_THREADS:-1}
+    VLDRIVE_CHECKPOINT:
+    VLDRIVE_API_KEY:
+  healthcheck:
+    test: ["CMD", "python", "-c", "import sys, urllib.request; sys.exit(0 if urllib.request.urlopen('http://127.0.0.1:8000/readyz', timeout=4).status == 200 else 1)"]
+    interval: 10s
+    timeout: 5s
+    retries: 3
+    start_period: 60s
+  depends_on:
+    redis:
+      condition: service_healthy
+  stop_signal: SIGTERM
+  stop_grace_period: 30s
+  restart: unless-stopped
 
 services:
   server:
@@ -90,6 +133,76 @@ services:
     # A named volume inherits the image's /reports ownership (uid 10001), so the non-root user
     # can write to it. Copy the report out with e.g.
     #   docker compose --profile loadtest cp loadtest:/reports ./reports
+    volumes:
+      - reports:/reports
+    restart: "no"
+
+  # ---- the fleet (profiles fleet, fleet-loadtest) ----------------------------------------
+  redis:
+    profiles: ["fleet", "fleet-loadtest"]
+    image: ${VLDRIVE_REDIS_IMAGE:-redis:7.0}
+    # the journal only needs to outlive a replica, not Redis itself: no snapshots, no AOF
+    command: ["redis-server", "--save", "", "--appendonly", "no"]
+    expose: ["6379"]
+    healthcheck:
+      test: ["CMD", "redis-cli", "ping"]
+      interval: 5s
+      timeout: 3s
+      retries: 5
+    restart: unless-stopped
+
+  replica-0: *replica
+  replica-1: *replica
+  replica-2: *replica
+
+  proxy:
+    profiles: ["fleet", "fleet-loadtest"]
+    image: ${VLDRIVE_HAPROXY_IMAGE:-haproxy:2.6}
+    volumes:
+      - ./deploy/haproxy.cfg:/usr/local/etc/haproxy/haproxy.cfg:ro
+    ports:
+      - "${VLDRIVE_PROXY_HTTP_PORT:-8080}:8000"     # REST (HTTP/1.1), hashed on /v1/sessions/{id}
+      - "${VLDRIVE_PROXY_GRPC_PORT:-50052}:50051"   # gRPC (h2c), hashed on x-session-id
+    depends_on:
+      replica-0:
+        condition: service_healthy
+      replica-1:
+        condition: service_healthy
+      replica-2:
+        condition: service_healthy
+    stop_signal: SIGUSR1            # HAProxy's soft stop: finish the requests in flight
+    restart: unless-stopped
+
+  fleet-loadtest:
+    profiles: ["fleet-loadtest"]
+    build:
+      context: .
+      target: client
+    image: ${VLDRIVE_SIM_IMAGE:-vldrive-sim:latest}
+    init: true
+    command:
+      - load
+      # through the proxy; gRPC: VLDRIVE_FLEET_URL=proxy:50051 VLDRIVE_SIM_TRANSPORT=grpc
+      - --url
+      - ${VLDRIVE_FLEET_URL:-http://proxy:8000}
+      - --transport
+      - ${VLDRIVE_SIM_TRANSPORT:-rest}
+      - --vehicles
+      - "${VLDRIVE_SIM_VEHICLES:-12}"
+      - --rate
+      - "${VLDRIVE_SIM_RATE:-10}"
+      - --duration
+      - "${VLDRIVE_SIM_DURATION:-60}"
+      - --report
+      - /reports
+    environment:
+      VLDRIVE_API_KEY:
+      VLDRIVE_THREADS: 1
+      MPLCONFIGDIR: /tmp
+      OMP_NUM_THREADS: 1
+    depends_on:
+      proxy:
+        condition: service_started
     volumes:
       - reports:/reports
     restart: "no"

@@ -94,6 +94,17 @@ def compose_haproxy(replicas: int = 3) -> str:
 
 
 # ================================================================================ processes
+def tool(name: str) -> str | None:
+    """The path of a system tool (Debian puts haproxy in /usr/sbin, off a user's PATH)."""
+    found = shutil.which(name)
+    if found:
+        return found
+    for d in ("/usr/sbin", "/usr/bin", "/usr/local/sbin", "/usr/local/bin"):
+        if os.access(f"{d}/{name}", os.X_OK):
+            return f"{d}/{name}"
+    return None
+
+
 def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
@@ -217,9 +228,9 @@ class Fleet:
 
     # ---------------------------------------------------------------- lifecycle
     def start(self) -> "Fleet":
-        for tool in ("haproxy",) + (("redis-server",) if self.journal else ()):
-            if shutil.which(tool) is None:
-                raise RuntimeError(f"{tool}: not installed (scripts/ensure-test-tools.sh "
+        for name in ("haproxy",) + (("redis-server",) if self.journal else ()):
+            if tool(name) is None:
+                raise RuntimeError(f"{name}: not installed (scripts/ensure-test-tools.sh "
                                    f"installs it: apt-get install haproxy redis-server)")
         if self.run_dir is None:
             self.run_dir = Path(tempfile.mkdtemp(prefix="vldrive-fleet-"))
@@ -288,7 +299,8 @@ class Fleet:
     # ---------------------------------------------------------------- redis
     def _start_redis(self) -> None:
         self.redis_port = free_port()
-        self.redis = _spawn(["redis-server", "--port", str(self.redis_port), "--bind", "127.0.0.1",
+        self.redis = _spawn([tool("redis-server"), "--port", str(self.redis_port),
+                             "--bind", "127.0.0.1",
                              "--save", "", "--appendonly", "no", "--dir", str(self.run_dir),
                              "--daemonize", "no", "--loglevel", "warning"],
                             self.run_dir / "redis.log")
@@ -367,11 +379,11 @@ class Fleet:
         cfg = render_haproxy([r.server for r in self.nodes], f"127.0.0.1:{self.rest_port}",
                              f"127.0.0.1:{self.grpc_port}", stats_socket=str(self.stats_socket))
         self.config_path.write_text(cfg)
-        check = subprocess.run(["haproxy", "-c", "-q", "-f", str(self.config_path)],
+        check = subprocess.run([tool("haproxy"), "-c", "-q", "-f", str(self.config_path)],
                                capture_output=True, text=True, timeout=30)
         if check.returncode != 0:
             raise RuntimeError(f"haproxy -c: {check.stdout}{check.stderr}")
-        self.proxy = _spawn(["haproxy", "-db", "-f", str(self.config_path)], self.proxy_log)
+        self.proxy = _spawn([tool("haproxy"), "-db", "-f", str(self.config_path)], self.proxy_log)
 
     def proxy_command(self, command: str) -> str:
         """A command on HAProxy's stats socket (`show stat`, `show servers state`, ...)."""

@@ -38,6 +38,11 @@ BUILD_STAGES = {"server": "server-build", "client": "client-build"}
 # environment variables a container may set that are not the server's own settings
 THREAD_VARS = {"OMP_NUM_THREADS", "MKL_NUM_THREADS"}
 OTHER_ALLOWED_ENV = {"MPLCONFIGDIR"}   # matplotlib cache dir for the non-root user
+# the fleet topology (profiles fleet / fleet-loadtest): proxy + redis + three replicas
+REPLICAS = ["replica-0", "replica-1", "replica-2"]
+FLEET = {"redis", "proxy", *REPLICAS}
+SERVICES = {"server", "loadtest", "fleet-loadtest", *FLEET}
+THIRD_PARTY = {"redis", "proxy"}       # upstream images, configured by command / file, no env
 
 
 @pytest.fixture(scope="module")
@@ -302,9 +307,15 @@ def _env(service: dict) -> dict:
 
 def test_compose_services_and_default_profile(compose):
     services = compose["services"]
-    assert set(services) == {"server", "loadtest"}
+    assert set(services) == SERVICES
     assert "profiles" not in services["server"], "`docker compose up` must start the server"
     assert services["loadtest"]["profiles"] == ["loadtest"]
+    # `docker compose up` / `--profile loadtest up` start what they did before the fleet
+    default = {n for n, s in services.items() if "profiles" not in s}
+    assert default == {"server"}
+    for name in FLEET:
+        assert set(services[name]["profiles"]) == {"fleet", "fleet-loadtest"}, name
+    assert services["fleet-loadtest"]["profiles"] == ["fleet-loadtest"]
 
 
 def test_compose_server(compose, final_stage):
@@ -325,6 +336,9 @@ def test_compose_server(compose, final_stage):
 
 def test_compose_env_uses_vldrive_prefix_with_defaults(compose):
     for name, svc in compose["services"].items():
+        if name in THIRD_PARTY:
+            assert "environment" not in svc, name
+            continue
         env = _env(svc)
         assert env, name
         for key in env:
@@ -356,6 +370,54 @@ def test_compose_loadtest(compose, client_stage):
     assert str(_env(svc)["VLDRIVE_THREADS"]) == "1"          # co-located: one thread
 
 
+def test_compose_fleet_replicas(compose, final_stage):
+    services = compose["services"]
+    server = services["server"]
+    for name in REPLICAS:
+        r = services[name]
+        # the server's image and its own command (0.0.0.0:8000 / :50051), the journal by env
+        assert r["image"] == server["image"] and r["build"] == {"context": ".", "target": "server"}
+        assert "command" not in r and "entrypoint" not in r
+        assert "ports" not in r, f"{name}: reached through the proxy only"
+        env = _env(r)
+        assert env["VLDRIVE_STATE_STORE"] == "redis://redis:6379/0"
+        for key in ("VLDRIVE_PRESET", "VLDRIVE_DTYPE", "VLDRIVE_CHECKPOINT", "VLDRIVE_API_KEY"):
+            assert env[key] == _env(server)[key], f"{name}: {key} differs from the server's"
+        assert r["healthcheck"]["test"][1:] == _healthcheck_cmd(final_stage)
+        assert r["depends_on"] == {"redis": {"condition": "service_healthy"}}
+        assert r["stop_grace_period"] == "30s" and r["restart"] == "unless-stopped"
+    # the replicas are one definition (a YAML anchor), not three copies that can drift
+    assert services["replica-0"] == services["replica-1"] == services["replica-2"]
+
+
+def test_compose_fleet_proxy_and_redis(compose):
+    services = compose["services"]
+    proxy, redis = services["proxy"], services["redis"]
+    assert re.fullmatch(r"\$\{VLDRIVE_HAPROXY_IMAGE:-haproxy:2\.6\}", proxy["image"])
+    assert "./deploy/haproxy.cfg:/usr/local/etc/haproxy/haproxy.cfg:ro" in proxy["volumes"]
+    assert (REPO / "deploy" / "haproxy.cfg").is_file()
+    # REST and gRPC published on their own host ports (not the single server's 8000 / 50051)
+    assert proxy["ports"] == ["${VLDRIVE_PROXY_HTTP_PORT:-8080}:8000",
+                              "${VLDRIVE_PROXY_GRPC_PORT:-50052}:50051"]
+    assert proxy["depends_on"] == {n: {"condition": "service_healthy"} for n in REPLICAS}
+    assert proxy["stop_signal"] == "SIGUSR1"
+    cmd = redis["command"]
+    assert cmd[0] == "redis-server" and "ports" not in redis
+    assert "redis-cli" in redis["healthcheck"]["test"]
+
+
+def test_compose_fleet_loadtest_goes_through_the_proxy(compose):
+    services = compose["services"]
+    svc, single = services["fleet-loadtest"], services["loadtest"]
+    assert svc["build"] == single["build"] and svc["image"] == single["image"]
+    cmd = [str(c) for c in svc["command"]]
+    assert cmd[0] == "load"
+    assert cmd[cmd.index("--url") + 1] == "${VLDRIVE_FLEET_URL:-http://proxy:8000}"
+    assert cmd[cmd.index("--report") + 1] == "/reports"
+    assert svc["depends_on"] == {"proxy": {"condition": "service_started"}}
+    assert str(_env(svc)["VLDRIVE_THREADS"]) == "1"
+
+
 def test_compose_file_has_no_obsolete_version_key(compose):
     assert "version" not in compose
 
@@ -369,7 +431,7 @@ def test_docker_compose_config_accepts_the_file():
                        capture_output=True, text=True, timeout=60)
     assert r.returncode == 0, r.stderr
     cfg = yaml.safe_load(r.stdout)
-    assert set(cfg["services"]) == {"server", "loadtest"}
+    assert set(cfg["services"]) == SERVICES
     server = cfg["services"]["server"]
     assert {("8000", "8000"), ("50051", "50051")} <= _ports(server)
     assert any("/readyz" in part for part in server["healthcheck"]["test"])
@@ -379,6 +441,13 @@ def test_docker_compose_config_accepts_the_file():
     assert cfg["services"]["loadtest"]["build"]["target"] == "client"
     assert server["build"].get("target", "server") == "server"
     assert cfg["services"]["loadtest"]["image"] != server["image"]
+    for name in REPLICAS:
+        assert _env(cfg["services"][name])["VLDRIVE_STATE_STORE"] == "redis://redis:6379/0"
+    proxy = cfg["services"]["proxy"]
+    assert _ports(proxy) == {("8080", "8000"), ("50052", "50051")}
+    vols = [v["source"] if isinstance(v, dict) else str(v).split(":")[0]
+            for v in proxy["volumes"]]
+    assert str(REPO / "deploy" / "haproxy.cfg") in vols
 
 
 # --- the image's entry command, outside Docker ------------------------------------------------
