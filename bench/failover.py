@@ -48,7 +48,7 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 from deploy.fleet import Fleet, retried  # noqa: E402
-from sim.client import Client, Frame, Unavailable  # noqa: E402
+from sim.client import Client, Frame, NotFound  # noqa: E402
 from sim.load import synthetic_frames  # noqa: E402
 
 
@@ -60,7 +60,6 @@ class Vehicle:
     sid: str = ""
     steps: int = 0
     latencies: list = field(default_factory=list)      # (answered at, seconds)
-    sdk_retries: int = 0
     errors: list = field(default_factory=list)
 
     def frame(self, k: int) -> Frame:
@@ -73,20 +72,29 @@ def _client(f: Fleet, transport: str) -> Client:
             else Client(f.grpc_target, transport="grpc", timeout=30))
 
 
+def open_session(f: Fleet, c: Client, v: Vehicle) -> str:
+    """A session for v. With the journal, any replica serves it (its home rebuilds it on the
+    first step). Without, only the replica that created it has it, and creates are balanced
+    round robin while steps hash on the id: open until the id's home is its creator (GET
+    through the proxy finds it), the others left to expire."""
+    while True:
+        sid = c.create_session("follow the road", vehicle_id=v.name).session_id
+        if f.journal:
+            return sid
+        try:
+            c.get_session(sid)
+            return sid
+        except NotFound:
+            continue
+
+
 def drive(f: Fleet, v: Vehicle, stop: threading.Event, period_s: float) -> None:
     try:
-        with _client(f, v.transport) as c:
-            v.sid = c.create_session("follow the road", vehicle_id=v.name).session_id
+        with _client(f, v.transport) as c:          # the SDK's own step retries on
+            v.sid = open_session(f, c, v)
             while not stop.is_set():
                 t0 = time.monotonic()
-                for attempt in (0, 1, 2):
-                    try:
-                        c.step(v.sid, v.steps, v.frame(v.steps))
-                        break
-                    except Unavailable:
-                        if attempt == 2:
-                            raise
-                        v.sdk_retries += 1          # the same frame index again
+                c.step(v.sid, v.steps, v.frame(v.steps))
                 t1 = time.monotonic()
                 v.latencies.append((t1, t1 - t0))
                 v.steps += 1
@@ -154,7 +162,6 @@ def kill_trial(f: Fleet, load: Load) -> dict:
     victim = collections.Counter(h for h in home.values() if h).most_common(1)[0][0]
     moved = [v for v in load.vehicles if home[v.name] == victim]
     n_log = len(f.proxy_log_lines())
-    sdk0 = {v.name: v.sdk_retries for v in moved}
     t_kill = time.monotonic()
     f.kill(int(victim[1:]))
     load.wait_steps(3)
@@ -162,11 +169,16 @@ def kill_trial(f: Fleet, load: Load) -> dict:
     for v in moved:
         after = [t for t, _ in v.latencies if t > t_kill]
         firsts.append(after[0] - t_kill if after else float("inf"))
+    time.sleep(0.3)
     log = f.proxy_log_lines()[n_log:]
-    per = collections.Counter()
-    for e in log:
-        per[e.get("sid")] += retried(e)
-    retries = [per[sid_hash(v.sid)] + v.sdk_retries - sdk0[v.name] for v in moved]
+    # retried requests: the proxy's own (rc) and the SDK's re-sends (step requests beyond
+    # the answers; ±1 for the requests in flight at either end of the window)
+    retries = []
+    for v in moved:
+        entries = [e for e in log if e.get("sid") == sid_hash(v.sid)]
+        answered = sum(1 for t, _ in v.latencies if t > t_kill)
+        retries.append(sum(retried(e) for e in entries)
+                       + max(0, sum(e["m"] == "POST" for e in entries) - answered - 1))
     t0 = time.monotonic()
     f.restart(int(victim[1:]))
     return {"victim": victim, "moved": len(moved), "first_answer_s": firsts,
@@ -381,6 +393,9 @@ def run_soak(args) -> str:
         log = f.proxy_log_lines()
         statuses = collections.Counter(e["st"] for e in log)
         proxy_retries = sum(retried(e) for e in log)
+        # the SDK's re-sends: step requests that reached the proxy beyond the steps answered
+        posts = collections.Counter(e.get("sid") for e in log if e.get("m") == "POST")
+        sdk_resends = sum(max(0, posts[sid_hash(v.sid)] - v.steps) for v in load.vehicles)
     steps = sum(v.steps for v in load.vehicles)
     lats = [x for v in load.vehicles for _, x in v.latencies]
     errors = [e for v in load.vehicles for e in v.errors]
@@ -401,11 +416,11 @@ def run_soak(args) -> str:
         "## Result",
         "",
         "| duration | steps answered | steps/s | p50 ms | p99 ms | kills | sessions lost | "
-        "client errors | proxy 5xx | proxy retries | SDK-caller retries |",
+        "client errors | proxy 5xx | proxy retries | SDK re-sends |",
         "|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
         f"| {duration:.0f} s | {steps} | {steps / duration:.1f} | {1e3 * pct(lats, 50):.0f} | "
         f"{1e3 * pct(lats, 99):.0f} | {len(kills)} | **{len(lost)}** | {len(errors)} | "
-        f"**{n5}** | {proxy_retries} | {sum(v.sdk_retries for v in load.vehicles)} |",
+        f"**{n5}** | {proxy_retries} | {sdk_resends} |",
         "",
         "A session counts as lost unless GET /v1/sessions/{id} through the proxy answers it with "
         "`frames_seen` equal to the frames its vehicle was answered for. Proxy statuses: "
