@@ -14,7 +14,9 @@ From Python (tests, benchmarks):
 The HAProxy configuration is rendered from deploy/haproxy.cfg.template, the same template the
 committed deploy/haproxy.cfg (docker-compose.yml) comes from; why each setting is what it is
 is written there. Every process is a child of the one that built the Fleet, started with
-PR_SET_PDEATHSIG (it dies with its parent, even on kill -9) and stopped by `stop()`.
+PR_SET_PDEATHSIG (`setpriv --pdeathsig KILL`: it dies with the thread that started it, even
+on kill -9 — start and restart replicas from a thread that outlives them) and stopped by
+`stop()`.
 
 Standard library only: no torch here (the replicas import it, this module does not).
 """
@@ -22,7 +24,6 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import ctypes
 import os
 import re
 import shutil
@@ -111,20 +112,21 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-def _die_with_parent() -> None:
-    """preexec: SIGKILL this child when the process that started it dies."""
-    try:
-        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGKILL)   # PR_SET_PDEATHSIG
-    except OSError:
-        pass
+def _with_parent_death(argv: list[str]) -> list[str]:
+    """argv run so that the child gets SIGKILL when the thread that started it dies (util-linux
+    `setpriv --pdeathsig`, which sets PR_SET_PDEATHSIG and execs). Not a Python preexec_fn:
+    that forces a plain fork(), whose child runs gRPC's fork handlers while this process's gRPC
+    threads are busy (a vehicle's channel), and aborts."""
+    setpriv = tool("setpriv")
+    return [setpriv, "--pdeathsig", "KILL", "--", *argv] if setpriv else argv
 
 
 def _spawn(argv: list[str], log_path: Path, env: dict | None = None,
            cwd: Path | None = None) -> subprocess.Popen:
     log = open(log_path, "ab")
     try:
-        return subprocess.Popen(argv, stdout=log, stderr=subprocess.STDOUT, env=env,
-                                cwd=cwd, preexec_fn=_die_with_parent)
+        return subprocess.Popen(_with_parent_death(argv), stdout=log, stderr=subprocess.STDOUT,
+                                env=env, cwd=cwd)
     finally:
         log.close()
 
