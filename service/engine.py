@@ -90,6 +90,7 @@ class _StepJob:
     deadline: float
     future: Future = field(default_factory=Future)
     enqueued: float = 0.0
+    front: object = None         # the front camera as received (for observers)
 
 
 @dataclass
@@ -120,6 +121,9 @@ class Engine:
         self._stopped = threading.Event()
         self.worker_batches = [0] * settings.resolved_workers()     # batches each worker has run
         self._warm = threading.Barrier(settings.resolved_workers())
+        # called (session, front ImageInput, StepOutcome) on the worker after each answered
+        # step (the live view, service/live.py): must be cheap and must not raise
+        self.observers: list = []
 
     # ------------------------------------------------------------------ lifecycle
     def start(self) -> "Engine":
@@ -297,7 +301,8 @@ class Engine:
                 raise ServiceError(Code.INVALID_ARGUMENT, e.message, field=e.field) from None
             deadline_ms = inp.deadline_ms if inp.deadline_ms > 0 else self.settings.deadline_ms
             job = _StepJob(sess, frame, float(inp.frame.speed), inp.frame_index, instr, notice,
-                           received, received + deadline_ms / 1000.0)
+                           received, received + deadline_ms / 1000.0,
+                           front=inp.frame.cameras.get("front"))
             fut = self._submit(job)
         except BaseException:
             self.store.release(sess)
@@ -444,6 +449,11 @@ class Engine:
                       "batch=%d queue_ms=%.1f model_ms=%.1f", log_id(s.id), j.frame_index,
                       r.kept_tokens, c.steer, c.throttle, c.brake, len(live), queue_ms, model_ms)
             j.future.set_result(out)
+            for observe in self.observers:
+                try:
+                    observe(s, j.front, out)
+                except Exception:            # a watcher's bug never fails a step
+                    log.exception("step observer failed")
 
 
 def model_info(engine: Engine) -> dict:

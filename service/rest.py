@@ -22,7 +22,7 @@ from wire import status as wire_status
 from wire.errors import Code, ServiceError, invalid
 from wire.v1 import policy_pb2 as pb
 
-from . import messages
+from . import live, messages
 from .engine import Engine, model_info
 from .metrics import CONTENT_TYPE_LATEST
 from .sessions import key_matches, owner_of
@@ -238,4 +238,5 @@ def create_app(engine: Engine) -> FastAPI:
     async def prom():
         return Response(metrics.render(), media_type=CONTENT_TYPE_LATEST)
 
+    live.install(app, engine)                    # /ui and /v1/live/* (service/live.py)
     return app
