@@ -41,16 +41,22 @@ from __future__ import annotations
 import logging
 import math
 import os
+import sys
 import time
 import tomllib
 from dataclasses import dataclass
 
 import numpy as np
 
-from wire import instructions as instruction_set
+if not __package__:
+    # the leaderboard imports an agent by file: `sim/` on sys.path, this module top-level
+    # ("carla_agent"); the SDK is imported from the repository root, one level up
+    sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
-from .client import Client, Frame, NotFound, VLDriveError
-from .sensors import CAMERA_MOUNTS, DEFAULT_SENSOR_SPEC, FOV_DEG, LIDAR_MOUNT, camera_sizes
+from sim.client import Client, Frame, NotFound, VLDriveError                   # noqa: E402
+from sim.sensors import (CAMERA_MOUNTS, DEFAULT_SENSOR_SPEC, FOV_DEG,         # noqa: E402
+                         LIDAR_MOUNT, camera_sizes)
+from wire import instructions as instruction_set                                # noqa: E402
 
 log = logging.getLogger("vldrive.carla_agent")
 

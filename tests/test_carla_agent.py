@@ -139,6 +139,18 @@ def test_agent_module_is_torch_free_and_carla_lazy():
     assert r.stdout.strip() == "VLDriveAgent"
 
 
+def test_the_leaderboard_can_load_the_agent_by_its_file():
+    # leaderboard_evaluator.py: sys.path.insert(0, dirname(--agent)); import_module(basename)
+    code = ("import importlib, sys; sys.path.insert(0, sys.argv[1]); "
+            "m = importlib.import_module('carla_agent'); "
+            "cls = getattr(m, m.get_entry_point()); "
+            "print(cls.__name__, sys.modules['sim.client'].__file__)")
+    r = subprocess.run([sys.executable, "-c", code, str(ROOT / "sim")], cwd="/",
+                       capture_output=True, text=True, env={"PATH": "/usr/bin:/bin"})
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.split() == ["VLDriveAgent", str(ROOT / "sim" / "client.py")]
+
+
 # ---------------------------------------------------------------------------- against a server
 @pytest.mark.parametrize("transport", ["rest", "grpc"])
 def test_agent_drives_through_the_server(tmp_path, transport):
