@@ -58,16 +58,23 @@ class _Entry:
 
 
 class LiveState:
-    """Latest state per session, for the live view. Thread-safe."""
+    """Latest state per session, for the live view. Thread-safe.
+
+    Front images are kept (one per session, renewed at most every `thumb_period_s`) only while
+    someone watches — a snapshot, stream event or thumbnail asked for in the last `watch_s`
+    seconds — so a server nobody watches holds no images and does no more than copy a few
+    fields per step."""
 
     def __init__(self, engine: Engine, thumb_period_s: float = 1.0, period_s: float = 0.5,
-                 clock=time.monotonic):
+                 watch_s: float = 10.0, clock=time.monotonic):
         self.engine = engine
         self.thumb_period_s = thumb_period_s
         self.period_s = period_s
+        self.watch_s = watch_s
         self.clock = clock
         self._lock = threading.Lock()
-        self._entries: dict[str, _Entry] = {}            # by key (log_id)
+        self._entries: dict[str, _Entry] = {}            # by session id
+        self._watched_until = float("-inf")
 
     # -- the engine's side (worker thread: cheap)
     def observe(self, session, front, outcome: StepOutcome) -> None:
@@ -92,18 +99,29 @@ class LiveState:
             e.version += 1
             e.state = state
             state["updated"] = now
-            if front is not None and now - e.front_at >= self.thumb_period_s:
+            if now >= self._watched_until:
+                e.front, e.thumb_jpeg = None, None          # nobody watches: keep no image
+            elif front is not None and now - e.front_at >= self.thumb_period_s:
                 e.front, e.front_at, e.thumb_jpeg = front, now, None
                 e.thumb += 1
-            state["thumb"] = e.thumb
+            state["thumb"] = e.thumb if e.front is not None else 0
+            stale = len(self._entries) > len(self.engine.store)
+        if stale:                    # sessions closed / expired since: drop their entries
+            self._prune()
 
-    # -- the watchers' side
-    def _live(self, owner: str | None) -> list[_Entry]:
-        """The caller's entries whose session is still open (closed / expired ones dropped)."""
+    def _prune(self) -> None:
         open_ids = {s.id for s in self.engine.store.all()}
         with self._lock:
             for sid in [sid for sid in self._entries if sid not in open_ids]:
                 del self._entries[sid]
+
+    # -- the watchers' side
+    def _live(self, owner: str | None) -> list[_Entry]:
+        """The caller's entries whose session is still open (closed / expired ones dropped);
+        being asked counts as being watched."""
+        self._prune()
+        with self._lock:
+            self._watched_until = self.clock() + self.watch_s
             return [e for e in self._entries.values() if e.owner == owner]
 
     def snapshot(self, owner: str | None, since: dict[str, int] | None = None) -> dict:
@@ -190,7 +208,8 @@ def install(app: FastAPI, engine: Engine, **kw) -> LiveState:
         async def events():
             sent: dict[str, int] = {}
             last_ids = None
-            while not await request.is_disconnected():
+            # (a draining server ends the stream: shutdown need not wait for the watchers)
+            while not engine.draining and not await request.is_disconnected():
                 snap = live.snapshot(owner, sent)
                 if snap["sessions"] or snap["ids"] != last_ids:
                     last_ids = snap["ids"]

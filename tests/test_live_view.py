@@ -145,11 +145,12 @@ ROWS = """[...document.querySelectorAll('#rows tr')].map(tr => ({
 def test_live_endpoints_are_behind_the_key_and_publish_no_session_ids():
     with servers(api_key=KEY) as srv:
         fleet = Fleet(srv.rest, 2)
-        fleet.step_all()
         assert httpx.get(srv.rest + "/ui").status_code == 200           # the page is static
         for path in ("/v1/live/sessions", "/v1/live/stream"):
             assert httpx.get(srv.rest + path).status_code == 401
         h = {"authorization": f"Bearer {KEY}"}
+        assert httpx.get(srv.rest + "/v1/live/sessions", headers=h).json()["total"] == 0
+        fleet.step_all()                  # (watched now: the front images are kept)
         snap = httpx.get(srv.rest + "/v1/live/sessions", headers=h).json()
         assert [s["vehicle_id"] for s in snap["sessions"]] == ["car-00", "car-01"]
         assert snap["sessions"][0]["notices"] == ["Please watch out for the bicycle up ahead."]
@@ -164,23 +165,35 @@ def test_live_endpoints_are_behind_the_key_and_publish_no_session_ids():
         fleet.close()
 
 
-def test_thumbnails_are_throttled_per_vehicle():
+def test_thumbnails_are_throttled_per_vehicle_and_kept_only_while_watched():
     with servers() as srv:
         live = srv.engine.observers[0].__self__
         c = Client(srv.rest)
         sid = c.create_session(vehicle_id="v").session_id
         frames = _frames()
-        for t in range(4):
-            c.step(sid, t, frames[t])
+        c.step(sid, 0, frames[0])
+        (e,) = live._entries.values()
+        assert e.front is None and e.state["thumb"] == 0       # nobody watches: no image kept
+        live.snapshot(None)                                      # a watcher
+        for t in range(1, 5):
+            c.step(sid, t, frames[t % 4])
         (st,) = live.snapshot(None)["sessions"]
-        assert st["frame_index"] == 3 and st["thumb"] == 1   # 4 steps within 1 s: one image
+        assert st["frame_index"] == 4 and st["thumb"] == 1   # 4 steps within 1 s: one image
         live.thumb_period_s = 0.0
-        c.step(sid, 4, frames[0])
+        c.step(sid, 5, frames[0])
         assert live.snapshot(None)["sessions"][0]["thumb"] == 2
+        # a closed session's entry goes with the next observed step, watched or not
+        other = c.create_session(vehicle_id="w").session_id
+        c.close_session(sid)
+        c.step(other, 0, frames[0])
+        assert [x.state["vehicle_id"] for x in live._entries.values()] == ["w"]
 
 
-@pytest.mark.skipif(CHROMIUM is None, reason="no chromium binary (scripts/ensure-test-tools.sh "
-                                             "installs Debian's chromium)")
+NO_CHROMIUM = pytest.mark.skipif(CHROMIUM is None, reason="no chromium binary "
+                                 "(scripts/ensure-test-tools.sh installs Debian's chromium)")
+
+
+@NO_CHROMIUM
 def test_live_view_in_headless_chromium(tmp_path):
     with servers(api_key=KEY) as srv:
         fleet = Fleet(srv.rest, 12)
@@ -233,3 +246,29 @@ def test_live_view_in_headless_chromium(tmp_path):
             b.close()
             fleet.close()
         assert not fleet.errors, fleet.errors
+
+
+@NO_CHROMIUM
+def test_a_hundred_vehicles_page_and_only_the_shown_rows_fetch_thumbnails(tmp_path):
+    with servers(api_key=KEY, max_sessions=128) as srv:
+        live = srv.engine.observers[0].__self__
+        fleet = Fleet(srv.rest, 100)
+        live.snapshot(None)                 # watched: the front images are kept
+        fleet.step_all()
+        b = Browser(tmp_path, srv.rest + f"/ui?key={KEY}")
+        try:
+            b.wait("document.getElementById('count').textContent === '100 sessions'",
+                   what="100 sessions listed")
+            assert b.js("document.getElementById('page').textContent") == "page 1 / 5"
+            rows = b.wait(f"(r => r.length === 20 && r.every(x => x.thumb > 0) && r)({ROWS})",
+                          what="20 rows with thumbnails")
+            assert [r["vehicle"] for r in rows] == [f"car-{i:02d}" for i in range(20)]
+            encoded = sorted(e.state["vehicle_id"] for e in live._entries.values()
+                             if e.thumb_jpeg is not None)
+            assert encoded == [f"car-{i:02d}" for i in range(20)]     # the page's rows only
+            b.js("document.getElementById('pagesize').value = '100';"
+                 "document.getElementById('pagesize').dispatchEvent(new Event('change')); 1")
+            b.wait(f"{ROWS}.length === 100", what="all 100 rows on one page")
+        finally:
+            b.close()
+            fleet.close()
