@@ -118,6 +118,7 @@ class _StepJob:
     deadline: float
     future: Future = field(default_factory=Future)
     enqueued: float = 0.0
+    front: object = None         # the front camera as received (for observers)
 
 
 @dataclass
@@ -159,6 +160,9 @@ class Engine:
         self._stopped = threading.Event()
         self.worker_batches = [0] * settings.resolved_workers()     # batches each worker has run
         self._warm = threading.Barrier(settings.resolved_workers())
+        # called (session, front ImageInput, StepOutcome) on the worker after each answered
+        # step (the live view, service/live.py): must be cheap and must not raise
+        self.observers: list = []
 
     # ------------------------------------------------------------------ lifecycle
     def start(self) -> "Engine":
@@ -468,7 +472,8 @@ class Engine:
                 raise ServiceError(Code.INVALID_ARGUMENT, e.message, field=e.field) from None
             deadline_ms = inp.deadline_ms if inp.deadline_ms > 0 else self.settings.deadline_ms
             job = _StepJob(sess, frame, float(inp.frame.speed), inp.frame_index, instr, notice,
-                           received, received + deadline_ms / 1000.0)
+                           received, received + deadline_ms / 1000.0,
+                           front=inp.frame.cameras.get("front"))
             fut = self._submit(job)
         except BaseException:
             self.store.release(sess)
@@ -625,6 +630,11 @@ class Engine:
         for (j, out), err in zip(answered, errs):
             if err is None:
                 j.future.set_result(out)
+                for observe in self.observers:
+                    try:
+                        observe(j.session, j.front, out)
+                    except Exception:            # a watcher's bug never fails a step
+                        log.exception("step observer failed")
             else:
                 j.future.set_exception(err)
 
