@@ -194,9 +194,11 @@ def route_instruction(route, position, start: int = 0, horizon_m: float = 60.0,
     `near_m` away — else "follow the road" (with the distance to the next manoeuvre, if any).
     The kind is what decides whether the instruction changed (a distance alone does not).
 
-    This is the agent's own route → instruction step; it renders with ``wire.instructions``
-    (the simulator's instruction language). # TODO(issue 13): point it at wire/navigation.py,
-    the egodriver front end's generator, once that is on main.
+    It renders with ``wire.instructions`` (the simulator's instruction language). It does not
+    read the route's geometry as ``wire.navigation`` does for AlpaSim's contract: a CARLA route
+    carries the global planner's RoadOption for every point, which names each manoeuvre
+    (LMDrive's agent builds its instructions from the same options), so geometry would only
+    guess what the planner says.
     """
     if not route:
         return "follow_road", instruction_set.id_for("follow_road"), 0
