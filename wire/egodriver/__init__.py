@@ -25,26 +25,9 @@ _GENERATED = tuple(f"{n}{suffix}" for n in _NAMES
 
 
 def generate(out_dir: Path = _HERE) -> None:
-    import shutil
-    import tempfile
-
-    import grpc_tools
-    from grpc_tools import protoc
-
-    include = str(Path(grpc_tools.__file__).parent / "_proto")
-    protos_root = _PROTO_DIR.parents[1]
-    with tempfile.TemporaryDirectory() as tmp:
-        rc = protoc.main(["grpc_tools.protoc", f"-I{protos_root}", f"-I{include}",
-                          f"--python_out={tmp}", f"--grpc_python_out={tmp}", f"--pyi_out={tmp}",
-                          *map(str, _PROTOS)])
-        if rc != 0:
-            raise RuntimeError(f"protoc failed ({rc}) on {_PROTO_DIR}")
-        for name in _GENERATED:
-            text = (Path(tmp) / "alpasim_grpc" / "v0" / name).read_text()
-            text = text.replace("from alpasim_grpc.v0 import", "from wire.egodriver import")
-            part = Path(tmp) / name
-            part.write_text(text)
-            shutil.move(str(part), str(Path(out_dir) / name))
+    from wire.protoc import compile_into
+    compile_into(_PROTOS, _PROTO_DIR.parents[1], "alpasim_grpc.v0", "wire.egodriver",
+                 _GENERATED, out_dir)
 
 
 def _stale() -> bool:

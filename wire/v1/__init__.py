@@ -22,39 +22,21 @@ _DOCS = "policy_pb2_docs.py"     # the .proto's comments by element name (the Op
 
 
 def generate(proto: Path = _PROTO, out_dir: Path = _HERE) -> None:
-    import shutil
-    import tempfile
-
-    import grpc_tools
-    from grpc_tools import protoc
-
     from google.api import field_behavior_pb2    # googleapis-common-protos ships the .proto
 
-    include = str(Path(grpc_tools.__file__).parent / "_proto")
+    from wire.protoc import compile_into
     googleapis = str(Path(field_behavior_pb2.__file__).parents[2])   # holds google/api/*.proto
-    protos_root = proto.parents[2]
-    with tempfile.TemporaryDirectory() as tmp:
-        rc = protoc.main(["grpc_tools.protoc", f"-I{protos_root}", f"-I{include}", f"-I{googleapis}",
-                          f"--python_out={tmp}", f"--grpc_python_out={tmp}",
-                          f"--pyi_out={tmp}", f"--descriptor_set_out={tmp}/policy.binpb",
-                          "--include_source_info", str(proto)])
-        if rc != 0:
-            raise RuntimeError(f"protoc failed ({rc}) on {proto}")
-        for name in _GENERATED:
-            text = (Path(tmp) / "vldrive" / "v1" / name).read_text()
-            text = text.replace("from vldrive.v1 import", "from wire.v1 import")
-            part = Path(tmp) / name
-            part.write_text(text)
-            shutil.move(str(part), str(Path(out_dir) / name))
-        (Path(out_dir) / _DOCS).write_text(_docs_module(Path(tmp) / "policy.binpb"))
+    fds = compile_into([proto], proto.parents[2], "vldrive.v1", "wire.v1", _GENERATED, out_dir,
+                       includes=[googleapis], descriptor_set=True)
+    (Path(out_dir) / _DOCS).write_text(_docs_module(fds))
 
 
-def _docs_module(descriptor_set: Path) -> str:
+def _docs_module(descriptor_set: bytes) -> str:
     """A module holding COMMENTS: full element name (vldrive.v1.StepRequest.frame_index) → the
     comment next to it in the .proto (generated Python descriptors carry no comments)."""
     from google.protobuf import descriptor_pb2
 
-    fds = descriptor_pb2.FileDescriptorSet.FromString(descriptor_set.read_bytes())
+    fds = descriptor_pb2.FileDescriptorSet.FromString(descriptor_set)
     f = fds.file[0]
     names: dict[tuple, str] = {}
 
