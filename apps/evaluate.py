@@ -2,7 +2,7 @@
 
     vldrive eval [--checkpoint DIR] [--split tiny|short|long|all] [--seed S] [--json]
                  [--url URL] [--transport grpc|rest] [--routes N] [--report-dir DIR]
-                 [--no-floor] [--no-expert] [--no-model] [--threads T]
+                 [--no-floor] [--no-expert] [--no-model] [--misleading] [--threads T]
 
 Splits by route length, like LangAuto's (every route's length is checked against its split
 before anything is driven; a route outside its range is an error that names it):
@@ -19,9 +19,12 @@ A long route and the short route of the same scenario and seed start alike (the 
 first ~220 m are the same road and traffic; the long highway has more traffic) but are scored
 over their own lengths, with their own navigator scripts.
 
-Three drivers on the same routes: `expert` (the simulator's reference driver, no server: the
-ceiling), `model` (the checkpoint with the navigator's instructions) and `floor` (the same
-model given an EMPTY instruction: what it does without language). Per split and driver: DS,
+Drivers on the same routes: `expert` (the simulator's reference driver, no server: the
+ceiling), `model` (the checkpoint with the navigator's instructions), `floor` (the same
+model given an EMPTY instruction: what it does without language) and, with --misleading,
+`misleading` (the model with LMDrive's misleading instructions injected: an impossible
+instruction — turn where there is no junction, the wrong exit — held 2 s, then the true one
+again; LMDrive's robustness column). Per split and driver: DS,
 RC, IS (means over routes, as LMDrive averages them), routes, completed routes, collisions,
 and the instruction-match rate at junctions, read off the driven trajectory: `turn_match`
 (intersection routes: did the vehicle leave the junction left / straight / right as
@@ -113,9 +116,12 @@ SPLITS: dict[str, Split] = {
     "long": Split("long", ("highway-follow", "racetrack-follow"), 4, 500.0, math.inf,
                   route_m=600.0),
 }
-DRIVERS = ("expert", "model", "floor")
+DRIVERS = ("expert", "model", "misleading", "floor")
 DRIVER_LABELS = {"expert": "expert (ceiling)", "model": "model",
-                 "floor": "floor (no instruction)"}
+                 "misleading": "model, misleading instr.", "floor": "floor (no instruction)"}
+# the instructions each driver is given (sim.drive.VehicleSim's modes)
+DRIVER_INSTRUCTIONS = {"expert": "normal", "model": "normal", "misleading": "misleading",
+                       "floor": "empty"}
 
 
 def route_seeds(seed: int, routes: int) -> list[int]:
@@ -401,7 +407,9 @@ def _drive(client, pairs, driver: str, instructions: str, sensor_spec, max_steps
     from sim.drive import run_routes
 
     def on_route(sim, res) -> dict:
-        extra = {"driver": driver}
+        extra = {"driver": driver,
+                 # impossible instructions the navigator injected (misleading mode only)
+                 "misleading_said": sum(1 for x in sim.spoken if x["kind"] == "misleading")}
         j = junction_outcome(sim)
         if j is not None:
             extra["junction"] = j
@@ -431,6 +439,7 @@ def _metrics(rep) -> dict:
         out[f"{kind}_match"] = (float(np.mean([j["match"] for j in js])) if js else None)
         out[f"{kind}_routes"] = len(js)
     out["errors"] = sum(1 for r in rs if r.extra.get("error"))
+    out["misleading_said"] = sum(int(r.extra.get("misleading_said", 0)) for r in rs)
     ms = [r.extra["server_total_ms_mean"] for r in rs if "server_total_ms_mean" in r.extra]
     if ms:
         out["server_ms_per_step"] = round(float(np.mean(ms)), 3)
@@ -447,7 +456,7 @@ def evaluate(checkpoint=None, split: str = "tiny", seed: int = 0, url: str | Non
              transport: str = "grpc", routes: int | None = None, floor: bool = True,
              expert: bool = True, report_dir=None, max_steps: int | None = None,
              route_m: float | None = None, scenarios=None, progress: bool = True, *,
-             model: bool = True, threads: int | None = None) -> dict:
+             model: bool = True, threads: int | None = None, misleading: bool = False) -> dict:
     """Run the suite (see the module docstring) → {split: {"expert" | "model" | "floor":
     metrics, "model_ds_over_expert": float | None, "length_m": [shortest, longest route]},
     "meta": {checkpoint, url, transport, seed, route_seeds, splits, drivers, threads, model,
@@ -459,7 +468,9 @@ def evaluate(checkpoint=None, split: str = "tiny", seed: int = 0, url: str | Non
     only (no server, no checkpoint). Quick runs: ``max_steps`` ends each route after that many
     ticks, ``route_m`` replaces every route's length (no length check then), ``scenarios``
     replaces each split's scenario list. ``threads``: the in-process engine's torch threads
-    (default DEFAULT_THREADS). Raises FileNotFoundError when no checkpoint is found and
+    (default DEFAULT_THREADS). ``misleading``: also drive the model with LMDrive's misleading
+    instructions injected (impossible ones, each held 2 s; sim.drive's "misleading" mode), its
+    own row. Raises FileNotFoundError when no checkpoint is found and
     ValueError for bad arguments or a route outside its split's length range."""
     t_start = time.perf_counter()
     _set_omp_policy()
@@ -474,11 +485,12 @@ def evaluate(checkpoint=None, split: str = "tiny", seed: int = 0, url: str | Non
         else:
             lengths = None
         plan.append((sp, pairs, lengths))
-    drivers = [d for d, on in (("expert", expert), ("model", model), ("floor", floor and model))
+    drivers = [d for d, on in (("expert", expert), ("model", model),
+                               ("misleading", misleading and model), ("floor", floor and model))
                if on]
     if not drivers:
         raise ValueError("drivers: nothing to drive (expert, model and floor all off)")
-    needs_server = "model" in drivers or "floor" in drivers
+    needs_server = any(d != "expert" for d in drivers)
     ckpt = None
     server = None
     client = None
@@ -515,7 +527,7 @@ def evaluate(checkpoint=None, split: str = "tiny", seed: int = 0, url: str | Non
             driven: list[float] = []
             for d in drivers:
                 rd = Path(report_dir) / sp.name / d if report_dir is not None else None
-                instr = "empty" if d == "floor" else "normal"
+                instr = DRIVER_INSTRUCTIONS[d]
                 if progress:
                     print(f"[eval] split {sp.name} ({sp.range_text()}), {d}: {len(pairs)} "
                           f"routes", file=sys.stderr, flush=True)
@@ -620,6 +632,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="routes per scenario (default: tiny 4, short 3, long 4)")
     p.add_argument("--report-dir", help="per-route BEV PNGs + report.json per split/driver")
     p.add_argument("--no-floor", action="store_true", help="skip the empty-instruction floor")
+    p.add_argument("--misleading", action="store_true",
+                   help="also drive the model with LMDrive's misleading instructions injected "
+                        "(its own row)")
     p.add_argument("--no-expert", action="store_true", help="skip the expert ceiling")
     p.add_argument("--no-model", action="store_true",
                    help="skip the model (and the floor): the expert only, no server")
@@ -638,7 +653,8 @@ def run(args) -> int:
                           floor=not args.no_floor, expert=not args.no_expert,
                           report_dir=args.report_dir, max_steps=args.max_steps,
                           route_m=args.route_m, scenarios=args.scenarios, progress=True,
-                          model=not args.no_model, threads=args.threads)
+                          model=not args.no_model, threads=args.threads,
+                          misleading=args.misleading)
     except (FileNotFoundError, ValueError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

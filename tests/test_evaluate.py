@@ -274,3 +274,22 @@ def test_cli_drive_expert_controller(tmp_path, capsys):
         build_parser().parse_args(["drive", "--driver", "expert-controller"])
     assert main(["drive", "--driver", "model", "--scenario", "intersection-left"]) == 2
     assert "--url" in capsys.readouterr().err
+
+
+def test_evaluate_misleading_mode_is_its_own_row(tiny_checkpoint, tmp_path):
+    # LMDrive's misleading-instruction mode: the same model, impossible instructions injected
+    r = evaluate.evaluate(checkpoint=tiny_checkpoint, split="tiny", routes=1, max_steps=40,
+                          scenarios=["intersection-left"], report_dir=tmp_path, progress=False,
+                          expert=False, floor=False, misleading=True)
+    t = r["tiny"]
+    assert set(t) >= {"model", "misleading"} and "floor" not in t
+    assert r["meta"]["drivers"] == ["model", "misleading"]
+    assert t["model"]["misleading_said"] == 0
+    assert isinstance(t["misleading"]["misleading_said"], int)
+    rep = json.loads((tmp_path / "tiny" / "misleading" / "report.json").read_text())
+    route = rep["routes"][0]
+    assert route["instructions_mode"] == "misleading"
+    said = [x for x in route["spoken"] if x["kind"] == "misleading"]
+    assert len(said) == route["misleading_said"] == t["misleading"]["misleading_said"]
+    assert "turn_match" in t["misleading"] and t["misleading"]["turn_routes"] == 1
+    assert "model, misleading instr." in evaluate.format_table(r)
