@@ -440,6 +440,8 @@ def _metrics(rep) -> dict:
         out[f"{kind}_routes"] = len(js)
     out["errors"] = sum(1 for r in rs if r.extra.get("error"))
     out["misleading_said"] = sum(int(r.extra.get("misleading_said", 0)) for r in rs)
+    # how often the end-of-instruction flag fired in closed loop (it clears the LM's frames)
+    out["end_fired"] = sum(int(r.extra.get("end_fired", 0)) for r in rs)
     ms = [r.extra["server_total_ms_mean"] for r in rs if "server_total_ms_mean" in r.extra]
     if ms:
         out["server_ms_per_step"] = round(float(np.mean(ms)), 3)

@@ -369,6 +369,7 @@ def train(c: TrainConfig, progress: bool = True, stop_at: int | None = None) -> 
         def validate():
             model.eval()
             l1s, acc, keep, n_end = [], [], [], 0
+            tp = fp = fn = 0
             for s in range(0, len(val_clips), 8):
                 terms, out, b = clip_loss(val_clips[s:s + 8], sample=False)
                 sup = (out.lm_frames & b["frame_valid"] & b["target_valid"])
@@ -377,12 +378,22 @@ def train(c: TrainConfig, progress: bool = True, stop_at: int | None = None) -> 
                 last = out.end_logits[:, -1].float().argmax(-1)
                 acc += (last == b["end_labels"][:, -1]).tolist()
                 n_end += int(b["end_labels"][:, -1].sum())
+                # the flag as serving fires it (P(end) > end_threshold), over every
+                # supervised LM frame: precision / recall of "the instruction is done"
+                fired = out.end_logits.float().softmax(-1)[..., 1] > cfg.end_threshold
+                truth = b["end_labels"] > 0
+                tp += int((fired & truth & sup).sum())
+                fp += int((fired & ~truth & sup).sum())
+                fn += int((~fired & truth & sup).sum())
                 fv = b["frame_valid"] & out.connected
                 keep.append(float((out.keep.float().mean(-1) * fv).sum() / fv.sum()))
             model.train()
             return {"waypoint_l1": float(np.mean(l1s)) if l1s else float("nan"),
                     "end_acc": float(np.mean(acc)) if acc else float("nan"),
                     "end_positives": n_end,
+                    "end_precision": tp / (tp + fp) if tp + fp else float("nan"),
+                    "end_recall": tp / (tp + fn) if tp + fn else float("nan"),
+                    "end_fired": tp + fp,
                     "kept_ratio": float(np.mean(keep)) if keep else float("nan"),
                     "keep_target": cfg.pruning.keep_ratio}
 

@@ -103,7 +103,17 @@ def test_shipped_checkpoint_config_is_the_mini_preset():
     from pathlib import Path
     ck = Path(__file__).resolve().parents[1] / "checkpoints" / "vldrive-mini" / "config.json"
     shipped = json.loads(ck.read_text())["config"]
-    assert json.loads(json.dumps(VLDriveConfig.from_name("vldrive-mini").to_dict())) == shipped
+    preset = json.loads(json.dumps(VLDriveConfig.from_name("vldrive-mini").to_dict()))
+    # every field the checkpoint records equals the preset's; fields added since (their
+    # defaults reproduce the old behaviour, e.g. loss.end_pos_weight = 1) load as defaults
+    for comp, value in shipped.items():
+        if isinstance(value, dict):
+            for k, v in value.items():
+                assert preset[comp][k] == v, f"{comp}.{k}"
+        else:
+            assert preset[comp] == value, comp
+    assert VLDriveConfig.from_dict(shipped).to_dict() == VLDriveConfig.from_name(
+        "vldrive-mini").to_dict()
 
 
 def test_derive_changes_only_the_named_fields():

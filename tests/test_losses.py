@@ -36,6 +36,30 @@ def test_loss_terms_match_formulas():
     assert set(out.keep.detach().unique().tolist()) <= {0.0, 1.0}
 
 
+def test_end_flag_class_weighting_is_weighted_ce():
+    # the positive class weighted: equals cross_entropy's own class weights (weighted mean)
+    import dataclasses
+    cfg, m, feats, wp, end, texts = _setup()
+    out = m.forward_clip(feats, texts)
+    w = 25.0
+    cfg_w = dataclasses.replace(cfg, loss=dataclasses.replace(cfg.loss, end_pos_weight=w))
+    got = vldrive_loss(out, wp, end, cfg_w).end
+    want = torch.nn.functional.cross_entropy(out.end_logits.reshape(-1, 2), end.reshape(-1),
+                                             weight=torch.tensor([1.0, w]))
+    assert torch.allclose(got, want, atol=1e-6)
+    plain = vldrive_loss(out, wp, end, cfg).end
+    assert not torch.allclose(got, plain)        # 1/6 positives: the weighting shows
+    # the positives' share of the gradient grows with the weight
+    logits = out.end_logits.detach().clone().requires_grad_(True)
+    pos = end.bool()
+
+    def pos_share(c):
+        g, = torch.autograd.grad(vldrive_loss(dataclasses.replace(out, end_logits=logits), wp,
+                                              end, c).end, logits)
+        return float(g[pos].abs().sum() / g.abs().sum())
+    assert pos_share(cfg_w) > pos_share(cfg) + 0.3
+
+
 def _scorer_grad(m):
     return sum(p.grad.abs().sum() for p in m.scorer.parameters() if p.grad is not None)
 

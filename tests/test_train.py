@@ -117,8 +117,12 @@ def test_lm_stage_lowers_loss_writes_loadable_checkpoint_and_resumes(root, tmp_p
     first = np.mean([r["loss"] for r in hist["train"][:4]])
     last = np.mean([r["loss"] for r in hist["train"][-4:]])
     assert last < first, (first, last)
-    for k in ("waypoint_l1", "end_acc", "kept_ratio", "keep_target"):
+    for k in ("waypoint_l1", "end_acc", "kept_ratio", "keep_target", "end_precision",
+              "end_recall", "end_fired"):
         assert k in hist["val"][-1]
+    v = hist["val"][-1]
+    assert v["end_fired"] >= 0 and (v["end_recall"] != v["end_recall"]        # nan: no positive
+                                    or 0.0 <= v["end_recall"] <= 1.0)
     model, tok = load_checkpoint(res["out"])          # serving checkpoint: no training branch
     assert model.reconstructor is None
     e0, _ = load_checkpoint(enc["out"])                # the encoder stayed frozen

@@ -181,6 +181,9 @@ class HeadsConfig:
 class LossConfig:
     waypoint_weight: float = 1.0
     end_weight: float = 0.2          # LMDrive's 0.2 · CE(end flag)
+    # weight of the positive class (the instruction is done) in CE(end): positives are ~1 % of
+    # LM frames, so unweighted the flag learns "never"; 1.0 is LMDrive's plain CE
+    end_pos_weight: float = 1.0
     prun_weight: float = 10.0        # λ1
     rec_weight: float = 1.0          # λ2
 

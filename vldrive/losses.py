@@ -1,5 +1,7 @@
 """Training objective: L = L1(waypoints) + 0.2·CE(end) + λ1·L_prun + λ2·L_rec.
 
+CE(end) weights the positive class by ``loss.end_pos_weight`` (rare: an instruction ends once).
+
 L_prun = (R − mean_j M_j)², averaged over frames (eq. loss_prun).
 L_rec  = Σ_j (1 − M_j)·‖F_j − F̂_j‖² / (N·C), averaged over frames: the paper's sum over pruned
 tokens, normalised by the token and channel counts so its scale does not depend on N or C.
@@ -44,7 +46,10 @@ def vldrive_loss(out: ClipOutput, waypoints: torch.Tensor, end_labels: torch.Ten
     wp_loss = (l1 * sup).sum() / nsup
     ce = F.cross_entropy(out.end_logits.float().reshape(-1, 2), end_labels.reshape(-1),
                          reduction="none").reshape(B, T)
-    end_loss = (ce * sup).sum() / nsup
+    # class weighting: a positive frame counts end_pos_weight times (normalised by the
+    # weighted count, as cross_entropy's own `weight` does, so the scale stays that of a CE)
+    w = torch.where(end_labels > 0, lw.end_pos_weight, 1.0) * sup
+    end_loss = (ce * w).sum() / w.sum().clamp(min=1e-6)
 
     if out.connected is not None:      # connector terms only where the connector ran
         frame_valid = frame_valid & out.connected
