@@ -177,8 +177,7 @@ def _named_params(model, head):
 
 # --- batches ---------------------------------------------------------------------------------
 
-def _clip_batch(specs, store, feats_of, sampler, tok, K: int, still_drop: float = 0.0,
-                rng=None):
+def _clip_batch(specs, store, feats_of, tok, K: int, still_drop: float = 0.0, rng=None):
     """ClipSpecs → model inputs, left-padded to the longest clip."""
     import numpy as np
     import torch
@@ -198,7 +197,7 @@ def _clip_batch(specs, store, feats_of, sampler, tok, K: int, still_drop: float 
             ok = ok & ~(still & (rng.uniform(size=len(ok)) < still_drop))
         wvalid.append(np.concatenate([np.zeros(pad, bool), ok]))
         fvalid.append(np.arange(T) >= pad)
-        lm.append(np.concatenate([np.zeros(pad, bool), sampler.lm_mask(len(s.frames))]))
+        lm.append(np.concatenate([np.zeros(pad, bool), s.lm]))
         e = np.zeros(T, np.int64)
         e[-1] = int(s.end_label)
         end.append(e)
@@ -349,7 +348,7 @@ def train(c: TrainConfig, progress: bool = True, stop_at: int | None = None) -> 
         params = [p for p in model.parameters() if p.requires_grad]
 
         def clip_loss(specs, sample=None, drop_rng=None):
-            b = _clip_batch(specs, store, feats_of, sampler, tok, K, c.still_drop, drop_rng)
+            b = _clip_batch(specs, store, feats_of, tok, K, c.still_drop, drop_rng)
             with torch.autocast(**amp):
                 out = model.forward_clip(b["feats"], b["texts"], lm_frames=b["lm_frames"],
                                          frame_valid=b["frame_valid"], sample=sample,

@@ -4,10 +4,15 @@ An LMDrive navigation entry is one instruction from ``start_frame`` to ``end_fra
 at which it is complete). LMDrive trains on the clip ending at ``end_frame``; a model that
 drives must also predict *during* the instruction, so a clip here ends at a random frame ``l``
 of the entry (at ``end_frame`` with probability ``p_end``, where the end label is 1), and
-covers the sensor frames ``max(start, l − max_frames + 1) … l`` (the memory-bank rate) of which
-every ``stride``-th counted back from ``l`` enters the LM — as at serving, where the LM sees a
-frame every 0.2 s and the newest frame is always predicted. A clip never crosses the start of its
-instruction: the server clears the LM's frames when the instruction changes.
+covers the sensor frames ``max(start, l − max_frames + 1) … l`` (the memory-bank rate).
+
+Which of them enter the LM is what the server does (vldrive/session.py ``commits_next``): the
+LM cache takes every ``stride``-th frame counted FORWARD from the instruction's start (the
+server's reset: a new instruction clears the LM's frames), and the newest frame is always
+predicted against that cache — so when ``l − start`` is odd at stride 2, the newest visual block
+sits 0.1 s after the last cached one. Counting back from ``l`` instead (always 0.2 s apart)
+trained a layout half of all served predictions never have. A clip never crosses the start of
+its instruction.
 Clips of one batch are left-padded to a common length (``frame_valid`` False).
 """
 from __future__ import annotations
@@ -30,6 +35,7 @@ class ClipSpec:
     instruction: str
     notices: list[tuple[int, str]]     # (clip frame index, text)
     end_label: bool             # the clip ends where the instruction is complete
+    lm: np.ndarray | None = None       # (T,) bool: the frames in the LM sequence (as served)
 
 
 def load_entries(root: str, store: FrameStore, skip_bad_cases: bool = True) -> list[dict]:
@@ -65,7 +71,8 @@ class ClipSampler:
         route = lmdrive._norm(entry["route_path"])
         notices = [(int(np.searchsorted(frames, fid)), text)
                    for fid, text in self.notices.get(route, []) if first <= fid <= last]
-        return ClipSpec(entry["route_no"], frames, str(entry["instruction"]), notices, end_label)
+        return ClipSpec(entry["route_no"], frames, str(entry["instruction"]), notices, end_label,
+                        self.lm_mask(frames, int(entry["start_frame"])))
 
     def sample(self, rng: np.random.Generator) -> ClipSpec:
         e = self.entries[int(rng.choice(len(self.entries), p=self.p))]
@@ -80,6 +87,10 @@ class ClipSampler:
         rng = np.random.default_rng(seed)
         return [self.sample(rng) for _ in range(n)]
 
-    def lm_mask(self, T: int) -> np.ndarray:
-        """(T,) bool: the frames that enter the LM, counted back from the last one."""
-        return ((T - 1 - np.arange(T)) % self.stride) == 0
+    def lm_mask(self, frames: np.ndarray, start: int) -> np.ndarray:
+        """(T,) bool for the clip's sensor frames: the frames the server committed to the LM
+        cache (every stride-th from the instruction's start ``start``) and the newest one
+        (always predicted, committed or not)."""
+        lm = ((np.asarray(frames) - int(start)) % self.stride) == 0
+        lm[-1] = True
+        return lm
