@@ -201,7 +201,7 @@ def _clip_batch(specs, store, feats_of, tok, K: int, still_drop: float = 0.0, rn
         e = np.zeros(T, np.int64)
         e[-1] = int(s.end_label)
         end.append(e)
-        segs = [(pad, tok.encode(s.instruction))]
+        segs = [(pad + s.warm, tok.encode(s.instruction))]      # arrives after the warm-up
         segs += [(pad + i, tok.encode(text)) for i, text in s.notices]
         texts.append(segs)
     return {"feats": torch.stack(feats), "waypoints": torch.from_numpy(np.stack(wps)),
@@ -322,8 +322,10 @@ def train(c: TrainConfig, progress: bool = True, stop_at: int | None = None) -> 
         notices = lmdrive.read_notices(os.path.join(c.data, "notice_instruction_list.json"))
         tr_e = [e for e in entries if e["route_no"] in set(train_routes)]
         va_e = [e for e in entries if e["route_no"] in set(val_routes)]
-        sampler = ClipSampler(tr_e, notices, c.clip_frames, cfg.lm_frame_stride, c.p_end)
-        vsampler = ClipSampler(va_e, notices, c.clip_frames, cfg.lm_frame_stride, c.p_end) \
+        sampler = ClipSampler(tr_e, notices, c.clip_frames, cfg.lm_frame_stride, c.p_end,
+                              cfg.mefa.memory_frames)
+        vsampler = ClipSampler(va_e, notices, c.clip_frames, cfg.lm_frame_stride, c.p_end,
+                               cfg.mefa.memory_frames) \
             if va_e else None
         K = cfg.heads.num_waypoints
         if c.train_encoder:

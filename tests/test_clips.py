@@ -64,3 +64,58 @@ def test_a_served_session_replayed_through_the_training_path(model, window):
             old_layout_differs |= bool((o2.waypoints[0, -1] - served[last].waypoints)
                                        .abs().max() > 1e-3)
     assert old_layout_differs
+
+
+INSTR_B = [11, 12, 13]
+NOTICE = [7, 8, 99]
+
+
+def test_memory_bank_carried_in_across_instructions_as_served(model):
+    # route: instruction A on frames 0-7, then B from frame 8 (and a notice at frame 10). The
+    # server's memory bank keeps the last Z sensor frames across the instruction change: a
+    # clip of B must lead with the Z frames before it (A's) to reproduce what it served
+    T, k, notice_at = 22, 8, 10
+    e = model.cfg.encoder
+    Z = model.cfg.mefa.memory_frames
+    feats = torch.randn(1, T, e.n_tokens, e.d_model, generator=torch.Generator().manual_seed(5))
+    for window in (1000, 3):
+        st = model.new_session(frame_window=window, lm_frame_stride=2)
+        model.set_instruction(st, INSTR)
+        served = [model.step([st], feats[:, t], clear_on_end=False,
+                             instructions=[INSTR_B if t == k else None],
+                             notices=[NOTICE if t == notice_at else None])[0]
+                  for t in range(T)]
+        entry = dict(_entry(k, T - 1))
+        warm = ClipSampler([entry], {"route_0": [(notice_at, "n")]}, max_frames=T, stride=2,
+                           memory_frames=Z)
+        cold = ClipSampler([entry], {"route_0": [(notice_at, "n")]}, max_frames=T, stride=2)
+        for last in range(k, T):
+            spec, c = warm.clip(entry, last, False), cold.clip(entry, last, False)
+            assert spec.warm == min(Z, k) and c.warm == 0
+            assert spec.frames[spec.warm] == k and not spec.lm[:spec.warm].any()
+            outs = []
+            for sp in (spec, c):
+                texts = [[(sp.warm, INSTR_B)] + [(i, NOTICE) for i, _ in sp.notices]]
+                with torch.no_grad():
+                    outs.append(model.forward_clip(feats[:, sp.frames], texts,
+                                                   lm_frames=torch.from_numpy(sp.lm)[None],
+                                                   window=window, sample=False, lm_only=True))
+            new, old = outs
+            assert (new.waypoints[0, -1] - served[last].waypoints).abs().max() <= TOL, last
+            assert (new.end_logits[0, -1] - served[last].end_logits).abs().max() <= TOL, last
+            if last < k + Z:         # later, the newest frame's bank lies inside the clip
+                assert (old.waypoints[0, -1] - served[last].waypoints).abs().max() > 1e-4, last
+
+
+def test_a_notice_before_a_truncated_clip_is_carried_in():
+    # the server keeps a notice until the instruction ends; a clip cut by max_frames that
+    # starts after the notice still has it (at its first frame), one from before the
+    # instruction's start is gone, as the server drops notices with a new instruction
+    entry = _entry(20, 80)
+    s = ClipSampler([entry], {"route_0": [(15, "old"), (30, "a"), (60, "b")]}, max_frames=10,
+                    stride=2, memory_frames=4)
+    c = s.clip(entry, 50, False)
+    assert c.frames[0] == 41 - 4 and c.warm == 4
+    assert c.notices == [(4, "a")]
+    c = s.clip(entry, 65, False)
+    assert c.notices == [(4, "a"), (4 + 60 - 56, "b")]

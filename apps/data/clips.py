@@ -12,7 +12,8 @@ server's reset: a new instruction clears the LM's frames), and the newest frame 
 predicted against that cache — so when ``l − start`` is odd at stride 2, the newest visual block
 sits 0.1 s after the last cached one. Counting back from ``l`` instead (always 0.2 s apart)
 trained a layout half of all served predictions never have. A clip never crosses the start of
-its instruction.
+its instruction's LM sequence; the memory bank and the notices are carried in as the server keeps
+them (see ``clip``).
 Clips of one batch are left-padded to a common length (``frame_valid`` False).
 """
 from __future__ import annotations
@@ -36,6 +37,7 @@ class ClipSpec:
     notices: list[tuple[int, str]]     # (clip frame index, text)
     end_label: bool             # the clip ends where the instruction is complete
     lm: np.ndarray | None = None       # (T,) bool: the frames in the LM sequence (as served)
+    warm: int = 0               # leading memory-only frames (before the clip's instruction)
 
 
 def load_entries(root: str, store: FrameStore, skip_bad_cases: bool = True) -> list[dict]:
@@ -53,12 +55,14 @@ def load_entries(root: str, store: FrameStore, skip_bad_cases: bool = True) -> l
 
 class ClipSampler:
     def __init__(self, entries: list[dict], notices: dict[str, list[tuple[int, str]]],
-                 max_frames: int = 80, stride: int = 2, p_end: float = 0.25):
+                 max_frames: int = 80, stride: int = 2, p_end: float = 0.25,
+                 memory_frames: int = 0):
         if not entries:
             raise ValueError("no navigation entries to sample clips from")
         self.entries = entries
         self.notices = notices
         self.max_frames, self.stride, self.p_end = int(max_frames), int(stride), float(p_end)
+        self.memory_frames = int(memory_frames)
         n = np.array([e["end_frame"] - e["start_frame"] + 1 for e in entries], np.float64)
         # longer instructions give more distinct clips, but a short turn instruction matters as
         # much as a long "follow the road": weight by length, capped at one full clip
@@ -66,13 +70,22 @@ class ClipSampler:
         self.p = w / w.sum()
 
     def clip(self, entry: dict, last: int, end_label: bool) -> ClipSpec:
-        first = max(int(entry["start_frame"]), last - self.max_frames + 1)
-        frames = np.arange(first, last + 1)
+        start = int(entry["start_frame"])
+        first = max(start, last - self.max_frames + 1)
+        # the memory bank as the server holds it: it keeps the last Z sensor frames across
+        # instructions, so up to Z frames before the clip (of this route, the previous
+        # instruction's too) lead it as memory-only frames (never in the LM, no targets)
+        warm = min(self.memory_frames, first)
+        frames = np.arange(first - warm, last + 1)
         route = lmdrive._norm(entry["route_path"])
-        notices = [(int(np.searchsorted(frames, fid)), text)
-                   for fid, text in self.notices.get(route, []) if first <= fid <= last]
+        # notices as the server holds them: one that arrived since the instruction's start but
+        # before the clip's first frame is still in force (a new instruction drops them)
+        notices = [(warm + max(0, int(fid) - first), text)
+                   for fid, text in self.notices.get(route, []) if start <= fid <= last]
+        lm = self.lm_mask(frames, start)
+        lm[:warm] = False
         return ClipSpec(entry["route_no"], frames, str(entry["instruction"]), notices, end_label,
-                        self.lm_mask(frames, int(entry["start_frame"])))
+                        lm, warm)
 
     def sample(self, rng: np.random.Generator) -> ClipSpec:
         e = self.entries[int(rng.choice(len(self.entries), p=self.p))]
