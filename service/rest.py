@@ -227,9 +227,13 @@ def create_app(engine: Engine) -> FastAPI:
     async def livez():
         return {"status": "ok"}
 
-    @app.get("/readyz", summary="Model loaded and warmed up, not draining")
+    @app.get("/readyz", summary="Model loaded and warmed up, not draining, state store up")
     async def readyz():
         if engine.ready.is_set() and not engine.draining:
+            # with a journal, a replica that cannot reach it would answer every journalled
+            # session 503: the proxy should send them elsewhere
+            if engine.journal is not None and not await run_in_threadpool(engine.journal.ping):
+                return JSONResponse({"status": "state store unreachable"}, status_code=503)
             return {"status": "ready", "preset": engine.model.cfg.name}
         return JSONResponse({"status": "draining" if engine.draining else "starting"},
                             status_code=503)           # (probes, not API messages)

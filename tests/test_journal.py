@@ -255,3 +255,26 @@ def test_a_write_that_lost_a_race_answers_unavailable_and_the_retry_rebuilds(red
         assert (s["frames_seen"], s["last_frame_index"]) == (2, 1)
     finally:
         a.stop(), b.stop()
+
+
+def test_readyz_says_when_the_state_store_is_unreachable():
+    # a replica that cannot reach its journal would answer every journalled session 503: it
+    # reports not ready, so the proxy's health check takes it out (and back once Redis is up)
+    from fastapi.testclient import TestClient
+
+    from redis_helpers import RedisServer
+    from service.rest import create_app
+    own = RedisServer()                        # its own server: this test stops it
+    eng = make_engine(state_store=own.url)
+    try:
+        c = TestClient(create_app(eng))
+        r = c.get("/readyz")
+        assert r.status_code == 200 and r.json()["status"] == "ready"
+        own.proc.kill()
+        own.proc.wait(10)
+        r = c.get("/readyz")
+        assert r.status_code == 503 and r.json() == {"status": "state store unreachable"}
+        assert c.get("/livez").status_code == 200        # alive, just not ready
+    finally:
+        eng.stop()
+        own.stop()
