@@ -111,6 +111,19 @@ def _hf_llama(tmp_path, shard=False, rope_theta=10000.0):
     return m, d
 
 
+def _causal_vs_transformers(ref, cfg, sd, n):
+    """(ours, transformers') last hidden states of one random n-token text, causal mode."""
+    lm = LiteLM(cfg).eval()
+    lm.load_state_dict(sd, strict=True)
+    ids = torch.randint(0, 320, (1, n), generator=torch.Generator().manual_seed(n))
+    z = torch.zeros(1, n, dtype=torch.long)
+    lay = TokenLayout(torch.ones(1, n, dtype=torch.bool), torch.arange(n)[None], z, z, z - 1,
+                      torch.ones(1, n, dtype=torch.bool))
+    with torch.no_grad():
+        return (lm.forward_full(lm.embed_tokens(ids), lay, attention="causal"),
+                ref.model(input_ids=ids).last_hidden_state)
+
+
 @pytest.mark.parametrize("shard", [False, True])
 def test_import_hf_llama_matches_transformers(tmp_path, shard):
     ref, d = _hf_llama(tmp_path, shard)
@@ -118,15 +131,7 @@ def test_import_hf_llama_matches_transformers(tmp_path, shard):
         assert (d / "model.safetensors.index.json").is_file()
     cfg, sd = import_hf_llama(d)
     assert (cfg.hidden, cfg.n_layers, cfg.n_heads, cfg.n_kv_heads, cfg.ffn_dim) == (64, 2, 4, 2, 160)
-    lm = LiteLM(cfg).eval()
-    lm.load_state_dict(sd, strict=True)
-    ids = torch.randint(0, 320, (1, 17))
-    z = torch.zeros(1, 17, dtype=torch.long)
-    lay = TokenLayout(torch.ones(1, 17, dtype=torch.bool), torch.arange(17)[None], z, z, z - 1,
-                      torch.ones(1, 17, dtype=torch.bool))
-    with torch.no_grad():
-        want = ref.model(input_ids=ids).last_hidden_state
-        got = lm.forward_full(lm.embed_tokens(ids), lay, attention="causal")
+    got, want = _causal_vs_transformers(ref, cfg, sd, 17)
     assert (got - want).abs().max() <= 1e-5
 
 
@@ -163,18 +168,8 @@ def test_import_hf_llama_reads_rope_parameters_of_transformers_5(tmp_path):
     assert "rope_theta" not in written and written["rope_parameters"]["rope_theta"] == 500000.0
     cfg, sd = import_hf_llama(d)
     assert cfg.rope_theta == 500000.0 and (cfg.n_heads, cfg.n_kv_heads) == (4, 2)
-    lm = LiteLM(cfg).eval()
-    lm.load_state_dict(sd, strict=True)
-    ids = torch.randint(0, 320, (1, 40))
-    z = torch.zeros(1, 40, dtype=torch.long)
-    lay = TokenLayout(torch.ones(1, 40, dtype=torch.bool), torch.arange(40)[None], z, z, z - 1,
-                      torch.ones(1, 40, dtype=torch.bool))
-    with torch.no_grad():
-        want = ref.model(input_ids=ids).last_hidden_state
-        got = lm.forward_full(lm.embed_tokens(ids), lay, attention="causal")
-        wrong = LiteLM(dataclasses.replace(cfg, rope_theta=10000.0)).eval()
-        wrong.load_state_dict(sd, strict=True)
-        off = wrong.forward_full(wrong.embed_tokens(ids), lay, attention="causal")
+    got, want = _causal_vs_transformers(ref, cfg, sd, 40)
+    off, _ = _causal_vs_transformers(ref, dataclasses.replace(cfg, rope_theta=10000.0), sd, 40)
     assert (got - want).abs().max() <= 1e-5
     assert (off - want).abs().max() > 1e-3          # the test can tell a wrong theta
 
