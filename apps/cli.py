@@ -89,7 +89,7 @@ def cmd_smoke(args) -> int:
         model = VLDrive(VLDriveConfig.from_name(args.preset)).to(parse_dtype(args.dtype)).eval()
         tok = default_tokenizer()
     state = model.new_state()
-    model.set_instruction(state, tok.encode(args.instruction))
+    model.set_instruction(state, model.check_text(args.instruction, "instruction", tok))
     ctrl = Controller()
     g = torch.Generator().manual_seed(0)
     times = []

@@ -177,7 +177,8 @@ def _named_params(model, head):
 
 # --- batches ---------------------------------------------------------------------------------
 
-def _clip_batch(specs, store, feats_of, tok, K: int, still_drop: float = 0.0, rng=None):
+def _clip_batch(specs, store, feats_of, tok, K: int, still_drop: float = 0.0, rng=None,
+                prepend_bos: bool = False):
     """ClipSpecs → model inputs, left-padded to the longest clip."""
     import numpy as np
     import torch
@@ -201,7 +202,8 @@ def _clip_batch(specs, store, feats_of, tok, K: int, still_drop: float = 0.0, rn
         e = np.zeros(T, np.int64)
         e[-1] = int(s.end_label)
         end.append(e)
-        segs = [(pad + s.warm, tok.encode(s.instruction))]      # arrives after the warm-up
+        # arrives after the warm-up; tokenised as the server does (lm.prepend_bos: BOS first)
+        segs = [(pad + s.warm, tok.encode(s.instruction, add_bos=prepend_bos))]
         segs += [(pad + i, tok.encode(text)) for i, text in s.notices]
         texts.append(segs)
     return {"feats": torch.stack(feats), "waypoints": torch.from_numpy(np.stack(wps)),
@@ -350,7 +352,8 @@ def train(c: TrainConfig, progress: bool = True, stop_at: int | None = None) -> 
         params = [p for p in model.parameters() if p.requires_grad]
 
         def clip_loss(specs, sample=None, drop_rng=None):
-            b = _clip_batch(specs, store, feats_of, tok, K, c.still_drop, drop_rng)
+            b = _clip_batch(specs, store, feats_of, tok, K, c.still_drop, drop_rng,
+                            cfg.lm.prepend_bos)
             with torch.autocast(**amp):
                 out = model.forward_clip(b["feats"], b["texts"], lm_frames=b["lm_frames"],
                                          frame_valid=b["frame_valid"], sample=sample,

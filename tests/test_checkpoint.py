@@ -98,8 +98,8 @@ def test_pickle_files_are_never_loaded(tmp_path):
         import_hf_llama(d)
 
 
-def _hf_llama(tmp_path, shard=False, rope_theta=10000.0):
-    hc = transformers.LlamaConfig(vocab_size=320, hidden_size=64, intermediate_size=160,
+def _hf_llama(tmp_path, shard=False, rope_theta=10000.0, vocab_size=320):
+    hc = transformers.LlamaConfig(vocab_size=vocab_size, hidden_size=64, intermediate_size=160,
                                   num_hidden_layers=2, num_attention_heads=4,
                                   num_key_value_heads=2, rope_theta=rope_theta,
                                   rms_norm_eps=1e-5, max_position_embeddings=256)
@@ -202,3 +202,33 @@ def test_hf_rope_theta_old_and_new_keys():
     assert hf_llama_config({**base, "rope_parameters": {"rope_type": "default",
                                                          "rope_theta": 5e5}}).rope_theta == 5e5
     assert hf_llama_config(base).rope_theta == 10000.0
+
+
+def test_hf_llama_instructions_start_with_bos(tmp_path):
+    # a pretrained LLaMA saw BOS-led sequences: the import turns prepend_bos on (off when the
+    # tokenizer says add_bos_token false), serving puts BOS before the instruction only, and
+    # the training path encodes it the same way
+    from vldrive.tokenizer import default_tokenizer
+    ref, d = _hf_llama(tmp_path, vocab_size=512)            # the default tokenizer's vocab
+    cfg, _ = import_hf_llama(d)
+    assert cfg.prepend_bos
+    (d / "tokenizer_config.json").write_text(json.dumps({"add_bos_token": False}))
+    assert not import_hf_llama(d)[0].prepend_bos
+    (d / "tokenizer_config.json").unlink()
+    model = vldrive_with_hf_llama(VLDriveConfig.from_name("vldrive-tiny"), d)
+    tok = default_tokenizer()
+    text = "Turn left at the next intersection."
+    ins = model.check_text(text, "instruction", tok)
+    assert ins.ids == tuple(tok.encode(text, add_bos=True)) and ins.ids[0] == tok.bos_id
+    assert model.check_text(text, "notice", tok, base=len(ins.ids)).ids == tuple(tok.encode(text))
+    # our own LM was trained without it: unchanged
+    own = VLDrive(VLDriveConfig.from_name("vldrive-tiny"))
+    assert own.check_text(text, "instruction", tok).ids == tuple(tok.encode(text))
+    # and the BOS counts against the text budget
+    from vldrive.session import check_text
+    n = len(tok.encode(text))
+    assert len(check_text(text, "instruction", max_tokens=n + 1, vocab_size=512, tokenizer=tok,
+                          bos_id=tok.bos_id).ids) == n + 1
+    with pytest.raises(ValueError, match=f"instruction: {n + 1} text tokens exceed the limit"):
+        check_text(text, "instruction", max_tokens=n, vocab_size=512, tokenizer=tok,
+                   bos_id=tok.bos_id)

@@ -146,6 +146,8 @@ def hf_llama_config(hf: dict) -> LMConfig:
                     n_kv_heads=hf.get("num_key_value_heads") or heads,
                     ffn_dim=hf["intermediate_size"],
                     rope_theta=theta,
+                    # LLaMA tokenizers put BOS first (add_bos_token, default true)
+                    prepend_bos=bool(hf.get("add_bos_token", True)),
                     norm_eps=float(hf.get("rms_norm_eps", 1e-6)))
 
 
@@ -169,6 +171,9 @@ def import_hf_llama(directory: str | Path) -> tuple[LMConfig, dict[str, torch.Te
     """
     d = Path(directory)
     cfg = hf_llama_config(json.loads((d / "config.json").read_text()))
+    tok_cfg = d / "tokenizer_config.json"           # where HF tokenizers record add_bos_token
+    if tok_cfg.is_file():
+        cfg.prepend_bos = bool(json.loads(tok_cfg.read_text()).get("add_bos_token", True))
     cfg.validate()
     sd: dict[str, torch.Tensor] = {}
     for path in _hf_weight_files(d):

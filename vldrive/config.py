@@ -146,6 +146,9 @@ class LMConfig:
     norm_eps: float = 1e-5
     attention: str = "ddia"          # "ddia" (the paper) or "causal" (a plain LLaMA)
     max_text_tokens: int = 256       # all text segments of one session together
+    # the instruction starts with the tokenizer's BOS: pretrained LLaMA-family LMs were trained
+    # on BOS-led sequences (the HF import sets it); our own LMs were trained without it
+    prepend_bos: bool = False
 
     @property
     def head_dim(self) -> int:

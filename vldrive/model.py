@@ -124,9 +124,16 @@ class VLDrive(nn.Module):
     new_state = new_session          # the older name, kept for the tools that use it
 
     def check_text(self, raw, field: str, tokenizer=None, base: int = 0) -> Text:
-        """`vldrive.session.check_text` with this model's limits (max_text_tokens, vocab)."""
+        """`vldrive.session.check_text` with this model's limits (max_text_tokens, vocab) and,
+        with ``lm.prepend_bos``, the tokenizer's BOS before a tokenised instruction."""
+        bos = None
+        if self.cfg.lm.prepend_bos and field == "instruction" and tokenizer is not None:
+            bos = tokenizer.bos_id
+            if bos is None:
+                raise ValueError("lm.prepend_bos: the tokenizer has no BOS token")
         return check_text(raw, field, max_tokens=self.cfg.lm.max_text_tokens,
-                          vocab_size=self.cfg.lm.vocab_size, tokenizer=tokenizer, base=base)
+                          vocab_size=self.cfg.lm.vocab_size, tokenizer=tokenizer, base=base,
+                          bos_id=bos)
 
     def _as_text(self, t, field: str, base: int) -> Text:
         # a Text was validated when it was made; token ids given directly are checked here

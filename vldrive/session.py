@@ -57,7 +57,7 @@ EMPTY_TEXT = Text("", ())         # a session opened without an instruction
 
 
 def check_text(raw: Any, field: str, *, max_tokens: int, vocab_size: int, tokenizer=None,
-               base: int = 0) -> Text:
+               base: int = 0, bos_id: int | None = None) -> Text:
     """The one validation of a client's text (an instruction or a notice).
 
     raw: a string or UTF-8 bytes (tokenised with ``tokenizer``: its checks name the field —
@@ -65,7 +65,8 @@ def check_text(raw: Any, field: str, *, max_tokens: int, vocab_size: int, tokeni
     that tokenise themselves: training, tools, tests). base: text tokens already in the session
     that this text comes after (0 for an instruction, which replaces them). Raises
     :class:`FieldError` naming ``field``: more than ``max_tokens`` in the session, or an id
-    outside the model's vocabulary ``[0, vocab_size)``.
+    outside the model's vocabulary ``[0, vocab_size)``. bos_id: put before a tokenised
+    text's ids (and counted in the budget) — the instruction of an LM with ``prepend_bos``.
     """
     if isinstance(raw, (list, tuple)):
         ids, text = [int(i) for i in raw], ""
@@ -80,6 +81,8 @@ def check_text(raw: Any, field: str, *, max_tokens: int, vocab_size: int, tokeni
                              else msg) from None
         text = bytes(raw).decode("utf-8") if isinstance(raw, (bytes, bytearray, memoryview)) \
             else raw
+        if bos_id is not None:       # the LM's sequence starts here (lm.prepend_bos)
+            ids = [int(bos_id)] + ids
     total = base + len(ids)
     if total > max_tokens:
         where = f" ({base} already in this session)" if base else ""
