@@ -64,7 +64,7 @@ from wire.errors import Code, ServiceError, invalid
 from vldrive.sensors import FrameInput, ImageInput
 from .engine import Engine, StepInput, model_info
 from .engine import log_id
-from .grpc_server import PolicyServicer, _abort
+from .grpc_server import PolicyServicer
 
 log = logging.getLogger("vldrive.egodriver")
 SERVICE = egodriver_pb2.DESCRIPTOR.services_by_name["EgodriverService"].full_name
@@ -216,6 +216,7 @@ def _native_sizes(engine: Engine) -> dict[str, tuple[int, int]]:
 
 class EgodriverServicer(egodriver_pb2_grpc.EgodriverServiceServicer):
     _owner = PolicyServicer._owner          # the same API-key check as vldrive.v1.Policy
+    TRANSPORT = "egodriver"
 
     def __init__(self, engine: Engine, max_image_age_us: int = MAX_IMAGE_AGE_US):
         self.engine = engine
@@ -225,14 +226,7 @@ class EgodriverServicer(egodriver_pb2_grpc.EgodriverServiceServicer):
         self._lock = threading.Lock()
 
     # -- helpers
-    def _call(self, name, context, fn):
-        try:
-            out = fn(self._owner(context))
-            self.engine.metrics.requests.labels("egodriver", name, "OK").inc()
-            return out
-        except ServiceError as e:
-            self.engine.metrics.requests.labels("egodriver", name, e.grpc_status.name).inc()
-            _abort(context, e)
+    _call = PolicyServicer._call            # auth, the counted outcome, errors as rich status
 
     def _rollout(self, uuid: str, owner) -> _Rollout:
         with self._lock:

@@ -34,6 +34,8 @@ def _abort(context, e: ServiceError):
 
 
 class PolicyServicer(pb_grpc.PolicyServicer):
+    TRANSPORT = "grpc"                          # the requests metric's transport label
+
     def __init__(self, engine: Engine):
         self.engine = engine
 
@@ -54,10 +56,10 @@ class PolicyServicer(pb_grpc.PolicyServicer):
     def _call(self, name, context, fn):
         try:
             out = fn(self._owner(context))
-            self.engine.metrics.requests.labels("grpc", name, "OK").inc()
+            self.engine.metrics.requests.labels(self.TRANSPORT, name, "OK").inc()
             return out
         except ServiceError as e:
-            self.engine.metrics.requests.labels("grpc", name, e.grpc_status.name).inc()
+            self.engine.metrics.requests.labels(self.TRANSPORT, name, e.grpc_status.name).inc()
             _abort(context, e)
 
     # -- unary
