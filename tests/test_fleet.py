@@ -183,9 +183,19 @@ class Phase:
         self.stop.set()
         for th in self.threads:
             th.join(60)
-        time.sleep(0.3)                          # HAProxy writes its last lines
-        self.log = self.f.proxy_log_lines()[self.log0:]
         self.answered = {v.name: len(v.results) - self.answered0[v.name] for v in self.vehicles}
+        # HAProxy writes a request's line when its stream closes, which can be after the client
+        # has its answer: wait (bounded) until every answered step is in the log, then a little
+        # longer for lines of re-sent requests
+        end = time.monotonic() + 15.0
+        while True:
+            self.log = self.f.proxy_log_lines()[self.log0:]
+            if all(sum(e["m"] == "POST" for e in self.entries(v)) >= self.answered[v.name]
+                   for v in self.vehicles) or time.monotonic() > end:
+                break
+            time.sleep(0.1)
+        time.sleep(0.3)
+        self.log = self.f.proxy_log_lines()[self.log0:]
 
     def entries(self, v: Vehicle) -> list[dict]:
         return [e for e in self.log if e.get("sid") == _sid_hash(v.sid)]
