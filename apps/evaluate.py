@@ -442,6 +442,11 @@ def _metrics(rep) -> dict:
     out["misleading_said"] = sum(int(r.extra.get("misleading_said", 0)) for r in rs)
     # how often the end-of-instruction flag fired in closed loop (it clears the LM's frames)
     out["end_fired"] = sum(int(r.extra.get("end_fired", 0)) for r in rs)
+    at = [f for r in rs for f in r.extra.get("end_fired_at", ())]
+    # … where: mid-manoeuvre (junction, ring, lane change: the context dropped while needed)
+    # and within 10 m of where the instruction in force is done (firing where it should)
+    out["end_fired_mid_manoeuvre"] = sum(bool(f["mid_manoeuvre"]) for f in at)
+    out["end_fired_near_end"] = sum(f["to_end_m"] <= 10.0 for f in at)
     ms = [r.extra["server_total_ms_mean"] for r in rs if "server_total_ms_mean" in r.extra]
     if ms:
         out["server_ms_per_step"] = round(float(np.mean(ms)), 3)
@@ -611,6 +616,11 @@ def format_table(result: dict) -> str:
                 + (f", {result[sp][d]['errors']} errors" if result[sp][d].get("errors") else "")
                 for d in DRIVERS if d in result[sp]]
         lines.append(f"{sp}: " + "; ".join(bits))
+        m = result[sp].get("model")
+        if m and "end_fired" in m:
+            lines.append(f"{sp}: model's end flag fired {m['end_fired']}× "
+                         f"({m.get('end_fired_near_end', 0)} within 10 m of the instruction's "
+                         f"end, {m.get('end_fired_mid_manoeuvre', 0)} mid-manoeuvre)")
     meta = result.get("meta", {})
     base = SEED_BASE + SEED_STRIDE * int(meta.get("seed", 0))
     lines.append(f"checkpoint {meta.get('checkpoint') or meta.get('url') or '-'}, suite seed "

@@ -60,9 +60,12 @@ class TrainConfig:
     frame_window: int = 0              # set the model's LM frame window (0: keep the config's);
                                        # a model should not serve more LM frames than it saw
     p_end: float = 0.25
+    end_pos_weight: float = 0.0        # set the model's loss.end_pos_weight (0: keep the config's)
     # Drop this share of the "standing still" frames (speed < 0.3 m/s and a target that stays
-    # within 1 m) from the waypoint loss: an expert waiting at a junction makes them a large
-    # mode at the stop line, and an L1 fit (a median) then learns never to start again.
+    # within 1 m) from the waypoint loss. Only the PARKED ones (the car never moves again on its
+    # route: the route is done) are candidates: a frame where the expert waits for a car and
+    # then goes on is kept, since waiting for crossing traffic is what the model must learn.
+    # (Dropping the waiting ones too, as the first recipes did, taught the model never to wait.)
     still_drop: float = 0.0
     # Encoder stage: weight of the auxiliary lane-pose loss, L1 on [lateral offset (m),
     # heading_scale · heading error (rad)] (frames whose dataset records no pose are skipped)
@@ -84,7 +87,7 @@ class TrainConfig:
             raise ValueError(f"val_fraction: must be in [0, 1), got {self.val_fraction}")
         if self.lr <= 0:
             raise ValueError(f"lr: must be > 0, got {self.lr}")
-        for name in ("lane_weight", "heading_scale"):
+        for name in ("lane_weight", "heading_scale", "end_pos_weight"):
             if float(getattr(self, name)) < 0:
                 raise ValueError(f"{name}: must be >= 0, got {getattr(self, name)}")
         return self
@@ -94,10 +97,12 @@ class TrainConfig:
 TRAIN_PRESETS: dict[str, dict] = {
     "mini-encoder": dict(stage="encoder", preset="vldrive-mini", steps=1200, batch=32, lr=2e-3,
                          warmup=40, val_every=200, ckpt_every=200, val_items=384),
-    # 20 LM frames (4 s) per clip and as the served window: 40 doubled the step time
+    # 25 LM frames (5 s) per clip over a served window of 20, so the last LM frames of a long
+    # clip are predicted after eviction, as served (40 LM frames doubled the step time); the
+    # end flag's positives (~1 % of LM frames) weighted 10×
     "mini-lm": dict(stage="lm", steps=900, batch=8, lr=1e-3, warmup=50, val_every=150,
-                    ckpt_every=150, val_items=96, clip_frames=40, frame_window=20,
-                    still_drop=1.0),
+                    ckpt_every=150, val_items=96, clip_frames=50, frame_window=20,
+                    still_drop=1.0, end_pos_weight=10.0),
     # for tests and smoke runs
     # (one thread: tiny ops on two threads stall when another process is busy)
     "tiny-encoder": dict(stage="encoder", preset="vldrive-tiny", steps=20, batch=4, lr=3e-3,
@@ -177,6 +182,21 @@ def _named_params(model, head):
 
 # --- batches ---------------------------------------------------------------------------------
 
+def parked_frames(speed, frames, waypoints):
+    """(T,) bool for a clip's frames: standing still (speed < 0.3 m/s, every target within
+    1 m) with the car never moving again (> 1 m/s) later on its route — parked at the route's
+    end, not waiting for traffic. ``speed`` is the route's (n,), ``waypoints`` the clip's
+    (T, K, 2)."""
+    import numpy as np
+    speed = np.asarray(speed, np.float64)
+    # moves_after[f]: some frame after f is faster than 1 m/s (a reverse running max)
+    fast = speed > 1.0
+    moves_after = np.zeros(len(speed), bool)
+    moves_after[:-1] = np.logical_or.accumulate(fast[::-1])[::-1][1:]
+    still = (speed[frames] < 0.3) & (np.abs(waypoints).max(axis=(1, 2)) < 1.0)
+    return still & ~moves_after[frames]
+
+
 def _clip_batch(specs, store, feats_of, tok, K: int, still_drop: float = 0.0, rng=None,
                 prepend_bos: bool = False):
     """ClipSpecs → model inputs, left-padded to the longest clip."""
@@ -194,8 +214,8 @@ def _clip_batch(specs, store, feats_of, tok, K: int, still_drop: float = 0.0, rn
         wps.append(np.concatenate([np.zeros((pad, K, 2), np.float32), w]))
         ok = v.all(axis=1)
         if still_drop > 0 and rng is not None:
-            still = (np.asarray(r.speed[s.frames]) < 0.3) & (np.abs(w).max(axis=(1, 2)) < 1.0)
-            ok = ok & ~(still & (rng.uniform(size=len(ok)) < still_drop))
+            ok = ok & ~(parked_frames(np.asarray(r.speed), s.frames, w)
+                        & (rng.uniform(size=len(ok)) < still_drop))
         wvalid.append(np.concatenate([np.zeros(pad, bool), ok]))
         fvalid.append(np.arange(T) >= pad)
         lm.append(np.concatenate([np.zeros(pad, bool), s.lm]))
@@ -255,7 +275,9 @@ def train(c: TrainConfig, progress: bool = True, stop_at: int | None = None) -> 
                                                  model.cfg.pruning)
     if c.frame_window:
         model.cfg.frame_window = int(c.frame_window)
-        model.cfg.validate()
+    if c.end_pos_weight:
+        model.cfg.loss.end_pos_weight = float(c.end_pos_weight)
+    model.cfg.validate()
     cfg = model.cfg
     model.train()
     head = CommandWaypointHead(cfg) if c.stage == "encoder" else None

@@ -19,11 +19,16 @@ DATA="$WORK/data"
 export OMP_WAIT_POLICY=PASSIVE
 start=$(date +%s)
 
-# 1. data: route seeds 0… (evaluation uses seeds >= 100000), DART-style steering noise
-for spec in intersection:30 roundabout:8 highway:4 racetrack:4; do
+# 1. data: route seeds 0… (evaluation uses seeds >= 100000), DART-style steering noise.
+# 20 routes per roundabout exit (8 left exits 2 / 3 never taken: the model left at exit 1),
+# 8 racetrack routes, and 600 m highway / racetrack routes (seeds 5000…, their own directories)
+# so that the long split's regime — laps, dense traffic, minutes of lane keeping — is in the data
+for spec in intersection:30 roundabout:20 highway:4 racetrack:8; do
   "$PY" -m apps.cli collect --out "$DATA" --scenarios "${spec%%:*}" --routes "${spec##*:}" \
       --seed 0 --noise 1.5 --workers 2 --preset vldrive-mini
 done
+"$PY" -m apps.cli collect --out "$DATA" --scenarios highway-follow,racetrack-follow --routes 3 \
+    --seed 5000 --route-m 600 --noise 1.5 --workers 2 --preset vldrive-mini
 
 # 2. encoder pre-training (per frame, command-conditioned waypoints), seed 0
 "$PY" -m apps.cli train --recipe mini-encoder --data "$DATA" --out "$WORK/encoder" --seed 0

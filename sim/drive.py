@@ -292,6 +292,28 @@ class VehicleSim:
                                     "kind": "notice", "text": notice})
         self._pending = (instr, notice)
 
+    def manoeuvre_windows(self) -> list[tuple[float, float]]:
+        """Route-progress spans (m) where the car is mid-manoeuvre: crossing an intersection,
+        on a roundabout's ring until its exit, changing lanes. An end-of-instruction firing in
+        one of them drops the LM's visual context while the car still needs it."""
+        i = self.sc.info
+        if "s_junction" in i:
+            return [(float(i["s_junction"]), float(i["s_exit"]))]
+        if "s_ring" in i:
+            return [(float(i["s_ring"]), float(i["s_exit"]))]
+        if "s_lane_change" in i:
+            return [(float(i["s_lane_change"]),
+                     float(i["s_lane_change"]) + float(i["lane_change_length"]))]
+        return []
+
+    def instruction_end_m(self) -> float:
+        """Metres of route until the instruction now in force is done (the navigator's next
+        instruction, or the route's end)."""
+        s = self.scorer.progress
+        nxt = self.sc.events[self._next_event].s if self._next_event < len(self.sc.events) \
+            else self.route.length
+        return max(0.0, float(nxt) - s)
+
     def _true_id(self) -> int | None:
         k = self._next_event - 1
         return self.sc.events[k].instruction_id() if k >= 0 else None
@@ -460,10 +482,11 @@ def drive_model(client, sim: VehicleSim, max_steps: int | None = None) -> dict:
     """Drive ``sim``'s route to its end with the server behind ``client`` (an SDK ``Client``):
     one session, one step per tick with the navigator's texts, the answer's controls applied.
     A server error ends the route (reason ``error``). → per-route extras (session id,
-    end_fired count, the server's mean step times, the error if any)."""
+    end_fired count and where each firing was — step, route progress, metres left of the
+    instruction, mid-manoeuvre or not —, the server's mean step times, the error if any)."""
     info = client.create_session(sim.instruction)
     sid = info.session_id
-    stats = {"model_ms": [], "total_ms": [], "end_fired": 0, "error": None}
+    stats = {"model_ms": [], "total_ms": [], "end_fired": 0, "fired_at": [], "error": None}
     try:
         while not sim.done:
             if max_steps is not None and sim.step_index >= max_steps:
@@ -479,14 +502,20 @@ def drive_model(client, sim: VehicleSim, max_steps: int | None = None) -> dict:
                 break
             stats["model_ms"].append(float(r.model_ms))
             stats["total_ms"].append(float(r.total_ms))
-            stats["end_fired"] += int(bool(r.end_fired))
+            if r.end_fired:
+                stats["end_fired"] += 1
+                prog = sim.scorer.progress
+                stats["fired_at"].append({
+                    "step": sim.step_index, "s": round(prog, 2),
+                    "to_end_m": round(sim.instruction_end_m(), 2),
+                    "mid_manoeuvre": any(a <= prog <= b for a, b in sim.manoeuvre_windows())})
             sim.apply(r.steer, r.throttle, r.brake, waypoints=r.waypoints)
     finally:
         try:
             client.close_session(sid)
         except Exception:
             pass
-    out = {"session_id": sid, "end_fired": stats["end_fired"]}
+    out = {"session_id": sid, "end_fired": stats["end_fired"], "end_fired_at": stats["fired_at"]}
     if stats["total_ms"]:
         out["server_total_ms_mean"] = round(float(np.mean(stats["total_ms"])), 3)
         out["server_model_ms_mean"] = round(float(np.mean(stats["model_ms"])), 3)

@@ -169,6 +169,9 @@ def test_evaluate_one_route_in_process(tiny_checkpoint, tmp_path):
         assert m["turn_match"] == 0.0 and m["exit_match"] is None   # 15 ticks: no junction yet
         assert set(m["by_scenario"]) == {"intersection-left"}
     assert t["model"]["server_ms_per_step"] > 0 and "server_ms_per_step" not in t["expert"]
+    fired = t["model"]
+    assert 0 <= fired["end_fired_mid_manoeuvre"] <= fired["end_fired"]
+    assert 0 <= fired["end_fired_near_end"] <= fired["end_fired"]
     assert isinstance(t["model_ds_over_expert"], float)
     assert 70.0 < t["length_m"][0] < 150.0
     meta = r["meta"]
@@ -181,6 +184,10 @@ def test_evaluate_one_route_in_process(tiny_checkpoint, tmp_path):
         rep = json.loads((tmp_path / "tiny" / d / "report.json").read_text())
         assert rep["routes"][0]["junction"]["taken"] == "none"
         assert rep["routes"][0]["instructions_mode"] == ("empty" if d == "floor" else "normal")
+        if d != "expert":   # every firing with its place on the route
+            at = rep["routes"][0]["end_fired_at"]
+            assert len(at) == rep["routes"][0]["end_fired"]
+            assert all({"step", "s", "to_end_m", "mid_manoeuvre"} == set(f) for f in at)
         assert (tmp_path / "tiny" / d / "intersection-left_seed100000.png").stat().st_size > 0
     assert json.loads((tmp_path / "eval.json").read_text())["tiny"]["model"]["routes"] == 1
     table = evaluate.format_table(r)

@@ -267,3 +267,24 @@ def test_sim_imports_without_torch():
                          timeout=120)
     assert out.returncode == 0, out.stderr
     assert "(600, 800, 3)" in out.stdout
+
+
+# --- where an end-of-instruction firing lands ------------------------------------------------
+
+def test_manoeuvre_windows_and_metres_left_of_the_instruction():
+    left = VehicleSim("intersection-left", 3)
+    (a, b), = left.manoeuvre_windows()
+    assert (a, b) == (left.sc.info["s_junction"], left.sc.info["s_exit"]) and 0 < a < b
+    ring = VehicleSim("roundabout-exit-2", 3)
+    (a, b), = ring.manoeuvre_windows()
+    assert (a, b) == (ring.sc.info["s_ring"], ring.sc.info["s_exit"]) and 0 < a < b
+    lc = VehicleSim("highway-lane-left", 3)
+    (a, b), = lc.manoeuvre_windows()
+    assert b - a == pytest.approx(lc.sc.info["lane_change_length"]) and a > 0
+    assert VehicleSim("racetrack-follow", 3).manoeuvre_windows() == []
+    # at the start: the first instruction holds until the navigator's next event
+    nxt = left.sc.events[1].s if len(left.sc.events) > 1 else left.route.length
+    assert left.instruction_end_m() == pytest.approx(nxt - left.scorer.progress)
+    for _ in range(30):                     # the expert drives on: fewer metres left
+        left.apply(*left.expert_action())
+    assert left.instruction_end_m() < nxt - 5.0

@@ -155,3 +155,20 @@ def test_bad_config_names_the_field(root, tmp_path):
         TrainConfig().validate()
     with pytest.raises(ValueError, match=r"^lane_weight: must be >= 0, got -1\.0"):
         TrainConfig(data=str(root), lane_weight=-1.0).validate()
+
+
+def test_parked_frames_are_only_the_ones_that_never_move_again():
+    from apps.train import parked_frames
+    # stand (waiting) 0-4, drive 5-9, stand 10-14 (the route's end)
+    speed = np.array([0.0] * 5 + [5.0] * 5 + [0.1] * 5)
+    frames = np.arange(15)
+    still_wp = np.zeros((15, 5, 2))
+    got = parked_frames(speed, frames, still_wp)
+    assert got.tolist() == [False] * 10 + [True] * 5
+    # a standing frame whose targets move (the expert is about to go) is not still at all
+    moving_wp = still_wp.copy()
+    moving_wp[12, -1, 1] = -3.0
+    assert parked_frames(speed, frames, moving_wp)[12] == False  # noqa: E712
+    # a clip's sub-range answers for its own frames, against the whole route's future
+    assert parked_frames(speed, np.arange(3, 12), still_wp[3:12]).tolist() == \
+        [False] * 7 + [True] * 2
