@@ -61,6 +61,9 @@ class TrainConfig:
                                        # a model should not serve more LM frames than it saw
     p_end: float = 0.25
     end_pos_weight: float = 0.0        # set the model's loss.end_pos_weight (0: keep the config's)
+    # paper Table 3 ablations applied to the model (vldrive.config.ABLATIONS, comma-separated:
+    # "ccdp" all tokens kept, "mefa" queries only, "ddia" plain causal attention)
+    ablate: str = ""
     # Drop this share of the "standing still" frames (speed < 0.3 m/s and a target that stays
     # within 1 m) from the waypoint loss. Only the PARKED ones (the car never moves again on its
     # route: the route is done) are candidates: a frame where the expert waits for a car and
@@ -83,6 +86,11 @@ class TrainConfig:
                      "workers"):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"{name}: must be >= 1, got {getattr(self, name)}")
+        from vldrive.config import ABLATIONS
+        for n in (x.strip() for x in self.ablate.split(",")):
+            if n and n not in ABLATIONS:
+                raise ValueError(f"ablate: unknown ablation {n!r}; choose from "
+                                 f"{', '.join(sorted(ABLATIONS))}")
         if not 0.0 <= self.val_fraction < 1.0:
             raise ValueError(f"val_fraction: must be in [0, 1), got {self.val_fraction}")
         if self.lr <= 0:
@@ -242,7 +250,7 @@ def train(c: TrainConfig, progress: bool = True, stop_at: int | None = None) -> 
     import torch
 
     from vldrive.checkpoint import load_checkpoint, save_checkpoint
-    from vldrive.config import VLDriveConfig
+    from vldrive.config import VLDriveConfig, ablate
     from .data import lmdrive
     from .data.clips import ClipSampler, load_entries
     from .data.frames import build_frame_store, to_encoder_inputs
@@ -268,7 +276,9 @@ def train(c: TrainConfig, progress: bool = True, stop_at: int | None = None) -> 
     else:
         model = VLDrive(VLDriveConfig.from_name(c.preset), with_reconstruction=(c.stage == "lm"))
         tok = default_tokenizer()
-    if c.stage == "lm" and model.reconstructor is None:
+    if c.ablate:
+        ablate(model.cfg, *[n.strip() for n in c.ablate.split(",") if n.strip()])
+    if c.stage == "lm" and model.reconstructor is None and model.cfg.pruning.enabled:
         from vldrive.pruning import TokenReconstructor
         e = model.cfg.encoder
         model.reconstructor = TokenReconstructor(e.n_tokens, e.d_model, model.cfg.lm.hidden,

@@ -155,6 +155,27 @@ def test_bad_config_names_the_field(root, tmp_path):
         TrainConfig().validate()
     with pytest.raises(ValueError, match=r"^lane_weight: must be >= 0, got -1\.0"):
         TrainConfig(data=str(root), lane_weight=-1.0).validate()
+    with pytest.raises(ValueError, match=r"^ablate: unknown ablation 'qformer'"):
+        TrainConfig(data=str(root), ablate="ccdp,qformer").validate()
+
+
+def test_lm_stage_ablation_and_end_weight_reach_the_exported_model(root, tmp_path):
+    """`--ablate ccdp,mefa --end-pos-weight 5`: trained as the ablated model (every token kept,
+    no reconstruction branch), exported with both in its config, and it serves."""
+    enc = train(_tc(root, tmp_path / "enc", "tiny-encoder", steps=2), progress=False)
+    res = train(_tc(root, tmp_path / "lm", "tiny-lm", init=enc["out"], steps=4, val_every=4,
+                    ckpt_every=4, ablate="ccdp,mefa", end_pos_weight=5.0), progress=False)
+    v = json.loads((tmp_path / "lm" / "history.json").read_text())["val"][-1]
+    assert v["kept_ratio"] == 1.0
+    model, tok = load_checkpoint(res["out"])
+    c = model.cfg
+    assert (c.pruning.enabled, c.mefa.enabled, c.loss.end_pos_weight) == (False, False, 5.0)
+    st = model.new_state()
+    model.set_instruction(st, tok.encode("Turn left at the next intersection."))
+    from vldrive.synthetic import synthetic_sensors
+    with torch.no_grad():
+        r = model.step([st], model.encode(synthetic_sensors(c.encoder, 1)))[0]
+    assert r.kept_tokens == c.encoder.n_tokens and torch.isfinite(r.waypoints).all()
 
 
 def test_parked_frames_are_only_the_ones_that_never_move_again():

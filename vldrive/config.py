@@ -97,6 +97,9 @@ class EncoderConfig:
 @dataclass
 class PruningConfig:
     """CCDP: token sparsification (eqs. 1-4) and the training-only reconstruction branch."""
+    # False: the ablation "w/o CCDP" (paper Table 3): every token kept, no scorer decision,
+    # no L_prun / L_rec
+    enabled: bool = True
     keep_ratio: float = 0.3          # R: target fraction of kept tokens (L_prun)
     min_keep: int = 8                # inference never keeps fewer tokens than this
     gumbel_tau: float = 1.0
@@ -116,6 +119,10 @@ class PruningConfig:
 @dataclass
 class MEFAConfig:
     """Memory bank + temporal encoding + BLIP-2-style Q-Former with kept tokens as queries."""
+    # False: the ablation "w/o MEFA" (paper Table 3): no memory bank average, no temporal
+    # encoding, no cross-attention — the kept tokens pass the Q-Former's self-attention / FFN
+    # layers as queries only
+    enabled: bool = True
     memory_frames: int = 10          # Z
     te_hidden: int = 512             # TE = MLP([F; B_avg]) hidden width
     qformer_hidden: int = 768
@@ -380,6 +387,26 @@ def _tiny() -> VLDriveConfig:
             "ffn_dim": 128, "max_text_tokens": 128},
         sensors={"front_width": 200, "front_height": 150, "front_resize": 73,
                  "side_width": 100, "side_height": 75, "side_resize": 37})
+
+
+# The paper's Table 3 ablations: (component, field, value) each
+ABLATIONS: dict[str, tuple[str, str, Any]] = {
+    "ccdp": ("pruning", "enabled", False),        # w/o CCDP: all tokens kept
+    "mefa": ("mefa", "enabled", False),           # w/o MEFA: queries only
+    "ddia": ("lm", "attention", "causal"),        # w/o DDIA: plain causal attention
+}
+
+
+def ablate(cfg: VLDriveConfig, *names: str) -> VLDriveConfig:
+    """Apply the named ablations (keys of ``ABLATIONS``) to ``cfg`` IN PLACE — a model built
+    from ``cfg`` shares its component objects, so it sees them — and validate. → ``cfg``."""
+    for n in names:
+        if n not in ABLATIONS:
+            raise ConfigError(f"ablate: unknown ablation {n!r}; choose from {sorted(ABLATIONS)}")
+    for n in names:
+        comp, fld, value = ABLATIONS[n]
+        setattr(getattr(cfg, comp), fld, value)
+    return cfg.validate()
 
 
 PRESETS = {

@@ -55,7 +55,8 @@ def vldrive_loss(out: ClipOutput, waypoints: torch.Tensor, end_labels: torch.Ten
         frame_valid = frame_valid & out.connected
     nval = frame_valid.sum().clamp(min=1)
     keep = out.keep.float()                                             # (B, T, N)
-    prun = ((cfg.pruning.keep_ratio - keep.mean(-1)) ** 2 * frame_valid).sum() / nval
+    prun = ((cfg.pruning.keep_ratio - keep.mean(-1)) ** 2 * frame_valid).sum() / nval \
+        if cfg.pruning.enabled else keep.new_zeros(())                  # w/o CCDP: no L_prun
     if out.reconstruction is not None:
         err = (out.feats.float() - out.reconstruction.float()).pow(2).mean(-1)  # (B, T, N)
         rec = ((1.0 - keep) * err).mean(-1)                            # (B, T)

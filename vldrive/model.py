@@ -16,6 +16,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import math
+
 import torch
 import torch.nn as nn
 
@@ -98,9 +100,15 @@ class VLDrive(nn.Module):
 
     def connect(self, feats: torch.Tensor, mem_avg: torch.Tensor, sample: bool):
         """feats, mem_avg (B, N, C) → F^v (B, K, H), idx/valid (B, K), counts, mask, log_probs."""
-        log_probs = self.scorer(feats)                                  # (B, N, 2)
-        mask = keep_mask(log_probs, self.cfg.pruning.min_keep, tau=self.cfg.pruning.gumbel_tau,
-                         sample=sample)                                 # (B, N)
+        if self.cfg.pruning.enabled:
+            log_probs = self.scorer(feats)                              # (B, N, 2)
+            mask = keep_mask(log_probs, self.cfg.pruning.min_keep,
+                             tau=self.cfg.pruning.gumbel_tau, sample=sample)   # (B, N)
+        else:   # w/o CCDP: every token kept (log P(keep) = 0, log P(drop) = -inf)
+            B, N = feats.shape[:2]
+            mask = feats.new_ones(B, N, dtype=torch.float32)
+            log_probs = torch.stack([torch.full_like(mask, -math.inf), torch.zeros_like(mask)],
+                                    dim=-1)                             # (B, N, 2)
         idx, valid, counts = pack_kept(mask)
         fv = self.mefa(feats, mem_avg, idx, valid, mask)                # (B, K, H)
         return fv, idx, valid, counts, mask, log_probs
@@ -299,7 +307,7 @@ class VLDrive(nn.Module):
             flat, mem_flat = flat[sel], mem_flat[sel]
         fv, idx, valid, counts, mask, log_probs = self.connect(flat, mem_flat, sample)
         rec = None
-        if self.reconstructor is not None and self.training:
+        if self.reconstructor is not None and self.training and self.cfg.pruning.enabled:
             rec = self.reconstructor(fv, idx, valid, mask, flat)        # (n, N, C)
         if sel is not None:        # scatter back to (B·T, …); unconnected frames stay zero
             n_all = B * T
