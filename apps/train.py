@@ -62,7 +62,7 @@ class TrainConfig:
     p_end: float = 0.25
     end_pos_weight: float = 0.0        # set the model's loss.end_pos_weight (0: keep the config's)
     # paper Table 3 ablations applied to the model (vldrive.config.ABLATIONS, comma-separated:
-    # "ccdp" all tokens kept, "mefa" queries only, "ddia" plain causal attention)
+    # "ccdp" all tokens kept, "mefa" no memory bank / TE, "ddia" plain causal attention)
     ablate: str = ""
     # Drop this share of the "standing still" frames (speed < 0.3 m/s and a target that stays
     # within 1 m) from the waypoint loss. Only the PARKED ones (the car never moves again on its

@@ -1,5 +1,6 @@
 """The paper's Table 3 ablations (vldrive.config.ABLATIONS) as real model variants: each does
-what its row says (all tokens kept; no memory / TE / cross-attention; plain causal attention),
+what its row says (all tokens kept; no memory bank / temporal encoding; plain causal
+attention),
 serves incrementally exactly as its full forward computes, trains, and round-trips through a
 checkpoint with the ablation recorded in its config."""
 import copy
@@ -94,7 +95,7 @@ def test_without_mefa_the_memory_bank_and_te_do_not_matter(base):
     out = m.forward_clip(clip_feats(m, 4, seed=2), [[(0, INSTR)]])
     out.waypoints.sum().backward()
     assert all(p.grad is None for p in m.mefa.temporal.parameters())
-    assert any(p.grad is not None for p in m.mefa.layers[0].self_qkv.parameters())
+    assert all(p.grad is not None for p in m.mefa.layers[0].cross_kv.parameters())  # F alone
 
 
 def test_without_ddia_is_plain_causal_attention_and_not_served_incrementally(base):

@@ -119,9 +119,8 @@ class PruningConfig:
 @dataclass
 class MEFAConfig:
     """Memory bank + temporal encoding + BLIP-2-style Q-Former with kept tokens as queries."""
-    # False: the ablation "w/o MEFA" (paper Table 3): no memory bank average, no temporal
-    # encoding, no cross-attention — the kept tokens pass the Q-Former's self-attention / FFN
-    # layers as queries only
+    # False: the ablation "w/o MEFA" (paper Table 3): no memory bank, no temporal encoding —
+    # the kept-token queries cross-attend the current frame's features alone (a plain Q-Former)
     enabled: bool = True
     memory_frames: int = 10          # Z
     te_hidden: int = 512             # TE = MLP([F; B_avg]) hidden width
@@ -392,7 +391,7 @@ def _tiny() -> VLDriveConfig:
 # The paper's Table 3 ablations: (component, field, value) each
 ABLATIONS: dict[str, tuple[str, str, Any]] = {
     "ccdp": ("pruning", "enabled", False),        # w/o CCDP: all tokens kept
-    "mefa": ("mefa", "enabled", False),           # w/o MEFA: queries only
+    "mefa": ("mefa", "enabled", False),           # w/o MEFA: no memory bank / TE
     "ddia": ("lm", "attention", "causal"),        # w/o DDIA: plain causal attention
 }
 

@@ -73,17 +73,15 @@ class QFormerLayer(nn.Module):
         B, L, H = x.shape
         return x.view(B, L, self.n_heads, H // self.n_heads).transpose(1, 2)  # (B, nh, L, d)
 
-    def forward(self, q: torch.Tensor, q_valid: torch.Tensor,
-                kv: torch.Tensor | None) -> torch.Tensor:
-        """q (B, K, h) queries, q_valid (B, K) bool, kv (B, N, C) or None (no cross-attention:
-        the "w/o MEFA" ablation) → (B, K, h)."""
+    def forward(self, q: torch.Tensor, q_valid: torch.Tensor, kv: torch.Tensor) -> torch.Tensor:
+        """q (B, K, h) queries, q_valid (B, K) bool, kv (B, N, C) → (B, K, h)."""
         B, K, H = q.shape
         a, b, c = self.self_qkv(q).chunk(3, dim=-1)
         mask = q_valid[:, None, None, :]                                # padded keys masked
         o = F.scaled_dot_product_attention(self._heads(a), self._heads(b), self._heads(c),
                                            attn_mask=mask)
         q = self.self_norm(q + self.self_out(o.transpose(1, 2).reshape(B, K, H)))
-        if self.cross and kv is not None:
+        if self.cross:
             k, v = self.cross_kv(kv).chunk(2, dim=-1)
             o = F.scaled_dot_product_attention(self._heads(self.cross_q(q)), self._heads(k),
                                                self._heads(v))
@@ -112,9 +110,10 @@ class MEFA(nn.Module):
                 valid: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
         """feats, mem_avg (B, N, C); idx/valid (B, K) kept tokens; mask (B, N) optional
         straight-through keep mask (training) → F^v (B, K, H_lm); padded slots are garbage."""
-        # w/o MEFA (cfg.enabled False): no temporal encoding and no cross-attention
+        # w/o MEFA (cfg.enabled False): no memory bank, no temporal encoding — the queries
+        # cross-attend the current frame's F alone, as a plain Q-Former would
         kv = feats + self.temporal(torch.cat([feats, mem_avg], dim=-1)) \
-            if self.cfg.enabled else None                               # (B, N, C)
+            if self.cfg.enabled else feats                              # (B, N, C)
         kept = feats.gather(1, idx[..., None].expand(-1, -1, feats.shape[-1]))  # (B, K, C)
         if mask is not None:
             # value 1 at kept slots; carries the straight-through gradient to the scorer
