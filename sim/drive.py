@@ -48,7 +48,7 @@ from typing import Any
 import numpy as np
 
 from sim.expert import Expert, ExpertAction, to_model_frame
-from sim.scenarios import DT, SCENARIOS, expand, make_scenario
+from sim.scenarios import DT, HIGHWAY_LANE_M, SCENARIOS, Route, expand, make_scenario
 from sim.scoring import RouteResult, RouteScorer, summarise
 from sim.sensors import Cameras, Lidar, WorldMap, camera_sizes, object_boxes
 from wire import instructions as instruction_set
@@ -72,6 +72,8 @@ BRAKE_DECEL = 6.0         # m/s² when brake is set
 ACCEL_RANGE = 8.0         # ContinuousAction acceleration range ±8 m/s² (sim.scenarios)
 MISLEAD_TICKS = 20        # a misleading instruction is held 2 s
 NOTICE_GAP = 80           # ticks between two dynamic notices
+LANE_SETTLE_M = 1.0       # lane_relative: the car is in a lane when its centre is this close …
+LANE_SETTLE_RAD = 0.15    # … and its heading this close to the road's (highway: heading 0)
 
 
 def control_to_action(steer: float, throttle: float, brake: bool, speed: float) -> np.ndarray:
@@ -122,7 +124,7 @@ class VehicleSim:
     def __init__(self, scenario: str, seed: int = 0, sensor_spec: dict | None = None, *,
                  instructions: str = "normal", notices: bool = False,
                  misleading_p: float = 0.2, lidar: Lidar | None = None,
-                 route_m: float | None = None):
+                 route_m: float | None = None, lane_relative: bool = False):
         if instructions not in ("normal", "empty", "misleading"):
             raise ValueError(f"instructions: must be normal, empty or misleading, "
                              f"got {instructions!r}")
@@ -137,6 +139,12 @@ class VehicleSim:
         self.scorer = RouteScorer(self.route)
         self.expert = Expert(self.route, self.sc.cruise_speed,
                              zones=self.sc.info.get("zones", ()))
+        # lane_relative (data collection): on a follow-the-lane highway route the expert
+        # follows the lane the car OCCUPIES, so a car pushed across a lane line by the DART
+        # noise is labelled "keep this lane", not "change back": "follow the lane" means the
+        # lane the camera sees the car in. (The scorer keeps the route: it is parallel.)
+        self.lane_relative = bool(lane_relative) and self._follows_lanes()
+        self._expert_lane = self.sc.info.get("lane")
         self.sensor_spec = sensor_spec
         self._lidar = lidar
         self._world: WorldMap | None = None
@@ -337,9 +345,46 @@ class VehicleSim:
         return found
 
     # --- the expert ------------------------------------------------------------------------
+    def _follows_lanes(self) -> bool:
+        """A highway route that only follows its lane (no lane change instructed)."""
+        return self.sc.group == "highway" and "s_lane_change" not in self.sc.info \
+            and "lanes" in self.sc.info
+
+    def occupied_lane(self) -> int | None:
+        """The highway lane the ego's centre is in (lanes are 4 m wide, lane k at y = 4k), or
+        None off the highway."""
+        if self.sc.group != "highway" or "lanes" not in self.sc.info:
+            return None
+        k = int(round(float(self.ego.position[1]) / HIGHWAY_LANE_M))
+        return min(max(k, 0), int(self.sc.info["lanes"]) - 1)
+
+    def _retarget_expert(self) -> None:
+        """Move the expert to the occupied lane once the car has SETTLED in it (centre within
+        LANE_SETTLE_M of the lane's centre line, heading within LANE_SETTLE_RAD of the road's):
+        a car only crossing a line is brought back, as before. Switching at the line itself
+        cascaded: at a steep heading the expert overshot into the next lane, switched again,
+        and left the road."""
+        lane = self.occupied_lane()
+        if lane is None or lane == self._expert_lane:
+            return
+        ego = self.ego
+        if abs(float(ego.position[1]) - lane * HIGHWAY_LANE_M) > LANE_SETTLE_M or \
+                abs(math.remainder(float(ego.heading), 2 * math.pi)) > LANE_SETTLE_RAD:
+            return
+        shift = (lane - int(self.sc.info["lane"])) * HIGHWAY_LANE_M
+        pts = self.route.points + np.array([0.0, shift])
+        old = self.expert
+        self.expert = Expert(Route(pts, smooth=0.0), self.sc.cruise_speed,
+                             zones=self.sc.info.get("zones", ()))
+        self.expert._i = old._i                       # the speed loop goes on as it was
+        self._expert_lane = lane
+
     def expert_action(self) -> tuple[float, float, bool]:
         """The reference driver's (steer, throttle, brake) for the current state; its planned
-        waypoints (model frame) are in ``self.last_expert.waypoints``."""
+        waypoints (model frame) are in ``self.last_expert.waypoints``. With ``lane_relative``
+        its route is first moved to the lane the car occupies (``self.expert.route``)."""
+        if self.lane_relative:
+            self._retarget_expert()
         others = [v for v in self.env.road.vehicles if v is not self.ego] + \
             list(self.env.road.objects)
         self.last_expert = self.expert.act(self.ego, others)

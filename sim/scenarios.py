@@ -66,8 +66,10 @@ from wire import instructions as instruction_set  # noqa: E402  (torch-free)
 __all__ = [
     "SCENARIOS", "GROUPS", "expand", "Route", "NavEvent", "MisleadWindow", "Scenario",
     "make_scenario", "make_env", "SIM_HZ", "POLICY_HZ", "DT", "EXTENDABLE", "DEFAULT_ROUTE_M",
+    "HIGHWAY_LANE_M",
 ]
 
+HIGHWAY_LANE_M = 4.0  # highway-v0's lane width (StraightLane.DEFAULT_WIDTH): lane k at y = 4k
 SIM_HZ = 20          # highway-env simulation frequency
 POLICY_HZ = 10       # one tick = one model step (LMDrive runs its model at 10 Hz)
 DT = 1.0 / POLICY_HZ
@@ -511,7 +513,7 @@ def _build_highway(kind: str, seed: int, rng, length: float | None = None) -> Sc
     env.road.vehicles = [v for v in env.road.vehicles if v is ego
                          or abs(v.position[0] - ego.position[0]) > 12.0]
     x0 = float(ego.position[0])
-    width = 4.0                                       # StraightLane.DEFAULT_WIDTH
+    width = HIGHWAY_LANE_M
     y0 = lane * width
     length = float(length) if extended else DEFAULT_ROUTE_M
     xs = np.arange(0.0, math.floor(length) + 1.0, 1.0)

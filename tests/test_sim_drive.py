@@ -288,3 +288,39 @@ def test_manoeuvre_windows_and_metres_left_of_the_instruction():
     for _ in range(30):                     # the expert drives on: fewer metres left
         left.apply(*left.expert_action())
     assert left.instruction_end_m() < nxt - 5.0
+
+
+def _ego_to_lane(sim, lane):
+    sim.ego.position[1] = lane * 4.0
+    sim.ego.heading = 0.0
+
+
+def test_lane_relative_expert_keeps_the_lane_the_car_occupies():
+    """Collection labels a follow-the-lane highway route against the lane the car is in: a car
+    pushed into the next lane is told to keep it (waypoints straight ahead), where the route's
+    own expert steers it back across the line."""
+    a = VehicleSim("highway-follow", 7, lane_relative=True)
+    b = VehicleSim("highway-follow", 7)
+    lane = a.sc.info["lane"]
+    other = lane + 1 if lane < a.sc.info["lanes"] - 1 else lane - 1
+    # only crossing the line (just over it, heading across): still brought back
+    a.ego.position[1] = 0.45 * lane * 4.0 + 0.55 * other * 4.0
+    a.ego.heading = 0.3 * (other - lane)
+    a.expert_action()
+    assert a.occupied_lane() == other and a._expert_lane == lane and a.expert.route is a.route
+    for sim in (a, b):
+        _ego_to_lane(sim, other)
+        sim.expert_action()
+    assert a.occupied_lane() == other and a._expert_lane == other
+    assert np.allclose(a.expert.route.points[:, 1], other * 4.0)
+    assert np.allclose(b.expert.route.points[:, 1], lane * 4.0)          # unchanged
+    lat_a = float(a.last_expert.waypoints[-1][0])      # model frame: x right
+    lat_b = float(b.last_expert.waypoints[-1][0])
+    assert abs(lat_a) < 0.3 and abs(lat_b) > 1.0
+    assert a.route is a.scorer.route                   # the scorer keeps the route
+    # a lane-change route keeps its instructed lanes
+    lc = VehicleSim("highway-lane-left", 7, lane_relative=True)
+    assert not lc.lane_relative
+    _ego_to_lane(lc, max(lc.sc.info["lane"] - 1, 0))
+    lc.expert_action()
+    assert lc.expert.route is lc.route

@@ -30,7 +30,10 @@ the state after the route's last tick is not a frame):
   noisy one), ``s`` (route progress, m), ``instruction_id`` (the navigation instruction in
   force), and the ego's pose against the route, the encoder's auxiliary lane target:
   ``lane_offset`` (m, signed, right of the route's centre line positive) and ``lane_heading``
-  (rad, the ego's heading minus the route's, wrapped to (−π, π]);
+  (rad, the ego's heading minus the route's, wrapped to (−π, π]). On a follow-the-lane highway
+  route "the route" is the lane the car occupies (``VehicleSim(lane_relative=True)``): a car
+  pushed across a lane line by the noise is labelled to keep that lane, and so are
+  ``waypoints`` and the command point;
 * ``<route>/collect_entries.json`` — the route's own index / navigation / notice entries and
   its result (RC, IS, DS, reason, collisions): the source of the three top-level files;
 * ``dataset_index.txt`` — ``<route_dir> <n_frames>`` per route;
@@ -217,8 +220,8 @@ def collect_route(root: str, scenario: str, seed: int, sensor_spec: dict | None 
     os.makedirs(os.path.join(tmp, "rgb_full"))
     os.makedirs(os.path.join(tmp, "lidar"))
 
-    sim = VehicleSim(scenario, int(seed), sensor_spec, notices=bool(notices), route_m=route_m)
-    route = sim.route
+    sim = VehicleSim(scenario, int(seed), sensor_spec, notices=bool(notices), route_m=route_m,
+                     lane_relative=True)
     rng = np.random.default_rng([int(seed), SCENARIOS.index(scenario), 0xDA27])
     p_start = float(noise) / NOISE_MAX
     left, offset, tscale = 0, 0.0, 1.0
@@ -240,6 +243,7 @@ def collect_route(root: str, scenario: str, seed: int, sensor_spec: dict | None 
             s = float(sim.scorer.progress)
             es, et, eb = sim.expert_action()
             ea = sim.last_expert
+            route = sim.expert.route     # the lane the car occupies on a follow-the-lane route
             wp = np.array(ea.waypoints, dtype=np.float64)
             cmd = route.point_at(float(ea.s) + COMMAND_AHEAD_M)
             lane_off, lane_dh = _lane_pose(route, ego.position, heading, s, np)
@@ -312,6 +316,7 @@ def collect_route(root: str, scenario: str, seed: int, sensor_spec: dict | None 
               "navigation": entries, "notices": notice_list, "result": result,
               "perturbed_frames": n_perturbed,
               "settings": {"noise": float(noise), "notices": bool(notices), "route_m": route_m,
+                           "lane_relative": True,
                            "max_steps": max_steps, "quality": int(quality),
                            "cameras": _camera_sizes(sensor_spec)}}
     with open(os.path.join(tmp, "measurements_all.json"), "w", encoding="utf-8") as fh:
