@@ -11,7 +11,8 @@ The JSON is rewritten after every (split, seed), so a run cut short keeps what i
 
     .venv/bin/python bench/closed_loop.py [--checkpoint DIR] [--splits tiny short long]
         [--seeds 3 4 5] [--floor-splits tiny] [--no-expert] [--baseline OLD.json]
-        [--out bench/results/closed_loop] [--notes NOTES.md] [--title TEXT]
+        [--out bench/results/closed_loop] [--notes NOTES.md] [--title TEXT] [--threads T]
+    .venv/bin/python bench/closed_loop.py --merge A.json B.json … [--baseline OLD.json] --out …
 """
 from __future__ import annotations
 
@@ -38,7 +39,7 @@ def junction_collisions(m: dict) -> int:
 
 def summary(results: dict, baseline: dict | None) -> str:
     """results {split: {seed: evaluate()[split]}} → the markdown summary against the targets."""
-    lines = ["| split | suite seed | model DS | expert DS | model / expert | target | floor DS "
+    lines = ["| split | suite seed | model DS | expert DS | model / expert (baseline's) | target | floor DS "
              "| exit match (routes) | junction collisions | baseline's | end flag fired "
              "(≤ 10 m of the end / mid-manoeuvre) |",
              "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
@@ -59,9 +60,11 @@ def summary(results: dict, baseline: dict | None) -> str:
             coll += jc
             b = (baseline or {}).get(sp, {}).get(seed, {}).get("model")
             bc = junction_collisions(b) if b else None
+            b_ratio = (baseline or {}).get(sp, {}).get(seed, {}).get("model_ds_over_expert")
             base_coll += bc or 0
             cells = [sp, seed, f"{m['ds']:.1f}", f"{e['ds']:.1f}" if e else "–",
-                     f"{ratio:.2f}" if ratio is not None else "–",
+                     (f"{ratio:.2f}" if ratio is not None else "–")
+                     + (f" ({b_ratio:.2f})" if b_ratio is not None else ""),
                      f"{TARGETS.get(sp, float('nan')):.2f}", f"{f['ds']:.1f}" if f else "–",
                      f"{em:.0%} ({m['exit_routes']})" if em is not None else "–",
                      str(jc), str(bc) if bc is not None else "–",
@@ -101,35 +104,61 @@ def main(argv=None) -> int:
     p.add_argument("--out", default=os.path.join(HERE, "results", "closed_loop"))
     p.add_argument("--notes", default=None, help="a markdown file appended to the report")
     p.add_argument("--title", default="Closed-loop evaluation")
+    p.add_argument("--threads", type=int, default=None, help="the in-process engine's threads")
+    p.add_argument("--merge", nargs="+", default=None, metavar="JSON",
+                   help="drive nothing: merge these runs' JSONs (e.g. one process per seed) "
+                        "into --out")
     args = p.parse_args(argv)
     baseline = None
     if args.baseline:
         with open(args.baseline) as f:
             baseline = json.load(f).get("results")
     results: dict = {}
-    blocks = []
+    blocks: dict = {}
     os.makedirs(os.path.dirname(args.out), exist_ok=True)
     argv_text = " ".join(argv if argv is not None else sys.argv[1:])
-    for sp in args.splits:
-        for s in args.seeds:
-            t0 = time.perf_counter()
-            floor = sp in args.floor_splits
-            r = evaluate(checkpoint=args.checkpoint, split=sp, seed=s, routes=args.routes,
-                         floor=floor, expert=not args.no_expert)
-            table = format_table(r)
-            print(table, flush=True)
-            results.setdefault(sp, {})[str(s)] = r[sp]
-            cmd = (f"vldrive eval --split {sp} --seed {s}"
-                   + (f" --checkpoint {args.checkpoint}" if args.checkpoint else "")
-                   + (f" --routes {args.routes}" if args.routes else "")
-                   + ("" if floor else " --no-floor") + (" --no-expert" if args.no_expert else ""))
-            blocks.append(f"### {sp}, suite seed {s} ({time.perf_counter() - t0:.0f} s)\n\n"
-                          f"`{cmd}`\n\n```\n{table}\n```\n")
-            with open(args.out + ".json", "w") as f:
-                json.dump({"argv": argv_text, "checkpoint": args.checkpoint,
-                           "results": results}, f, indent=1, default=str)
+    commands = [argv_text]
+
+    def save_json():
+        with open(args.out + ".json", "w") as f:
+            json.dump({"argv": argv_text, "commands": commands, "checkpoint": args.checkpoint,
+                       "results": results, "blocks": blocks}, f, indent=1, default=str)
+
+    if args.merge:
+        commands = []
+        for path in args.merge:
+            with open(path) as f:
+                run = json.load(f)
+            commands += run.get("commands", [run.get("argv", "")])
+            for sp, by_seed in run["results"].items():
+                results.setdefault(sp, {}).update(by_seed)
+                blocks.setdefault(sp, {}).update(run.get("blocks", {}).get(sp, {}))
+    else:
+        for sp in args.splits:
+            for s in args.seeds:
+                t0 = time.perf_counter()
+                floor = sp in args.floor_splits
+                r = evaluate(checkpoint=args.checkpoint, split=sp, seed=s, routes=args.routes,
+                             floor=floor, expert=not args.no_expert, threads=args.threads)
+                table = format_table(r)
+                print(table, flush=True)
+                results.setdefault(sp, {})[str(s)] = r[sp]
+                cmd = (f"vldrive eval --split {sp} --seed {s}"
+                       + (f" --checkpoint {args.checkpoint}" if args.checkpoint else "")
+                       + (f" --routes {args.routes}" if args.routes else "")
+                       + ("" if floor else " --no-floor")
+                       + (" --no-expert" if args.no_expert else ""))
+                blocks.setdefault(sp, {})[str(s)] = (
+                    f"### {sp}, suite seed {s} ({time.perf_counter() - t0:.0f} s)\n\n"
+                    f"`{cmd}`\n\n```\n{table}\n```\n")
+                save_json()
+    order = [sp for sp in ("tiny", "short", "long") if sp in results] + \
+        [sp for sp in results if sp not in ("tiny", "short", "long")]
+    results = {sp: dict(sorted(results[sp].items(), key=lambda kv: int(kv[0]))) for sp in order}
+    save_json()
+    runs = "; ".join(f"`python bench/closed_loop.py {c}`" for c in commands)
     head = (f"# {args.title}\n\n"
-            f"Produced by `python bench/closed_loop.py {argv_text}` on {platform.machine()}, "
+            f"Produced by {runs} on {platform.machine()}, "
             f"{os.cpu_count()} cores, {time.strftime('%Y-%m-%d')}. Route seeds are held out from "
             "training (training uses seeds < 10000, the suite 100000 + 1000·S + k).\n\n"
             "## Against the targets\n\n" + summary(results, baseline) + "\n")
@@ -137,8 +166,9 @@ def main(argv=None) -> int:
     if args.notes and os.path.isfile(args.notes):
         with open(args.notes) as f:
             notes = "\n" + f.read()
+    body = "\n".join(blocks.get(sp, {}).get(seed, "") for sp in results for seed in results[sp])
     with open(args.out + ".md", "w") as f:
-        f.write(head + "## Per split and seed\n\n" + "\n".join(blocks) + notes)
+        f.write(head + "## Per split and seed\n\n" + body + notes)
     print(f"wrote {args.out}.md / .json")
     return 0
 
