@@ -65,11 +65,13 @@ class TrainConfig:
     # "ccdp" all tokens kept, "mefa" no memory bank / TE, "ddia" plain causal attention)
     ablate: str = ""
     # Drop this share of the "standing still" frames (speed < 0.3 m/s and a target that stays
-    # within 1 m) from the waypoint loss. Only the PARKED ones (the car never moves again on its
-    # route: the route is done) are candidates: a frame where the expert waits for a car and
-    # then goes on is kept, since waiting for crossing traffic is what the model must learn.
-    # (Dropping the waiting ones too, as the first recipes did, taught the model never to wait.)
+    # within 1 m) from the waypoint loss: with keep_waiting only the PARKED ones (the car never
+    # moves again on its route), so the frames where the expert waits for a car and then goes
+    # on are learned; without it all of them (an L1 fit, a median, of the expert's waits at a
+    # stop line learns "stay stopped"). Measured (issue 14): keep_waiting in mini-lm made the
+    # car stop at the roundabout's entry and never go on (blocked on every exit-1 route).
     still_drop: float = 0.0
+    keep_waiting: bool = False
     # Encoder stage: weight of the auxiliary lane-pose loss, L1 on [lateral offset (m),
     # heading_scale · heading error (rad)] (frames whose dataset records no pose are skipped)
     lane_weight: float = 0.5
@@ -206,7 +208,7 @@ def parked_frames(speed, frames, waypoints):
 
 
 def _clip_batch(specs, store, feats_of, tok, K: int, still_drop: float = 0.0, rng=None,
-                prepend_bos: bool = False):
+                prepend_bos: bool = False, keep_waiting: bool = False):
     """ClipSpecs → model inputs, left-padded to the longest clip."""
     import numpy as np
     import torch
@@ -222,8 +224,9 @@ def _clip_batch(specs, store, feats_of, tok, K: int, still_drop: float = 0.0, rn
         wps.append(np.concatenate([np.zeros((pad, K, 2), np.float32), w]))
         ok = v.all(axis=1)
         if still_drop > 0 and rng is not None:
-            ok = ok & ~(parked_frames(np.asarray(r.speed), s.frames, w)
-                        & (rng.uniform(size=len(ok)) < still_drop))
+            drop = parked_frames(np.asarray(r.speed), s.frames, w) if keep_waiting else \
+                (np.asarray(r.speed[s.frames]) < 0.3) & (np.abs(w).max(axis=(1, 2)) < 1.0)
+            ok = ok & ~(drop & (rng.uniform(size=len(ok)) < still_drop))
         wvalid.append(np.concatenate([np.zeros(pad, bool), ok]))
         fvalid.append(np.arange(T) >= pad)
         lm.append(np.concatenate([np.zeros(pad, bool), s.lm]))
@@ -385,7 +388,7 @@ def train(c: TrainConfig, progress: bool = True, stop_at: int | None = None) -> 
 
         def clip_loss(specs, sample=None, drop_rng=None):
             b = _clip_batch(specs, store, feats_of, tok, K, c.still_drop, drop_rng,
-                            cfg.lm.prepend_bos)
+                            cfg.lm.prepend_bos, c.keep_waiting)
             with torch.autocast(**amp):
                 out = model.forward_clip(b["feats"], b["texts"], lm_frames=b["lm_frames"],
                                          frame_valid=b["frame_valid"], sample=sample,
