@@ -326,7 +326,10 @@ def test_kill9_and_rolling_restart_under_load(fleet):
         else:
             assert servers == {home[v.name]}, f"{v.name} moved though its replica lived"
             assert kill_retries[v.name] == 0, (v.name, kill_phase.entries(v))
-    assert max(moved_after) <= 1.0, f"moved sessions answered {moved_after} s after kill -9"
+    # failed over by the proxy's redispatch, not by a timeout (timeout server is 60 s, the
+    # client's 30 s): a liveness bound, not a speed target — bench/failover.py measures how
+    # fast (≤ 0.45 s alone); 1.27 s was seen here with the cores shared with a training run
+    assert max(moved_after) < 10.0, f"moved sessions answered {moved_after} s after kill -9"
     assert len(affected) >= 2
 
     # -- the rolling restart: every replica drained and came back; a vehicle saw at most one
