@@ -32,7 +32,7 @@ test: $(STAMP)
 	$(VPY) -m pytest
 
 # The default model (checkpoints/vldrive-mini, committed): rebuilt from scratch by the
-# project's own collect + train (scripts/make-model.sh, ~40 min on 2 cores) when missing.
+# project's own collect + train (scripts/make-model.sh, ~95 min on 2 cores) when missing.
 MODEL := checkpoints/vldrive-mini/config.json
 model: $(MODEL)
 $(MODEL): | $(STAMP)

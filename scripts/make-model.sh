@@ -3,8 +3,9 @@
 # the simulator's expert collects the data, then the two training stages run. Every seed is
 # fixed, so the same commands give the same data (byte for byte) and, on the same machine and
 # torch build, the same weights. `make model` runs this when the checkpoint is missing.
-# Measured on the 2-core dev machine: collect ~6 min (30k frames), frame store ~2.5 min,
-# encoder 1200 steps ~35 min, feature cache ~7 min, LM stage 900 steps ~15-20 min: ~70 min.
+# Measured on the 2-core dev machine (issue 14's recipe, 45.6k frames): collect 10.3 min,
+# frame store ~5 min, encoder 1200 steps ~37 min, feature cache 13.2 min, LM stage 900 steps
+# 29.4 min: ~95 min — over the 90-minute budget (the recipe before it: ~70 min on 30k frames).
 # (The checkpoint is committed, so `make serve` never waits for this; the 40-minute recipe of
 # the first model, 700 encoder steps on 24k frames, did not learn to keep its lane.)
 # Run it alone: a second busy process makes 2-thread torch collapse (7 s instead of 1 s a step).
