@@ -203,8 +203,13 @@ def parked_frames(speed, frames, waypoints):
     fast = speed > 1.0
     moves_after = np.zeros(len(speed), bool)
     moves_after[:-1] = np.logical_or.accumulate(fast[::-1])[::-1][1:]
-    still = (speed[frames] < 0.3) & (np.abs(waypoints).max(axis=(1, 2)) < 1.0)
-    return still & ~moves_after[frames]
+    return still_frames(speed, frames, waypoints) & ~moves_after[frames]
+
+
+def still_frames(speed, frames, waypoints):
+    """(T,) bool: standing still (speed < 0.3 m/s) with every target within 1 m."""
+    import numpy as np
+    return (np.asarray(speed)[frames] < 0.3) & (np.abs(waypoints).max(axis=(1, 2)) < 1.0)
 
 
 def _clip_batch(specs, store, feats_of, tok, K: int, still_drop: float = 0.0, rng=None,
@@ -224,8 +229,8 @@ def _clip_batch(specs, store, feats_of, tok, K: int, still_drop: float = 0.0, rn
         wps.append(np.concatenate([np.zeros((pad, K, 2), np.float32), w]))
         ok = v.all(axis=1)
         if still_drop > 0 and rng is not None:
-            drop = parked_frames(np.asarray(r.speed), s.frames, w) if keep_waiting else \
-                (np.asarray(r.speed[s.frames]) < 0.3) & (np.abs(w).max(axis=(1, 2)) < 1.0)
+            drop = (parked_frames if keep_waiting else still_frames)(np.asarray(r.speed),
+                                                                     s.frames, w)
             ok = ok & ~(drop & (rng.uniform(size=len(ok)) < still_drop))
         wvalid.append(np.concatenate([np.zeros(pad, bool), ok]))
         fvalid.append(np.arange(T) >= pad)
