@@ -4,8 +4,9 @@ Transports call the public methods here (create / get / close a session, set an 
 add a notice, step). Validation and sensor decoding happen in the caller's thread, before any
 session is touched; work then goes onto one bounded queue. A single worker thread owns the
 model: it gathers pending steps of different sessions into one batch (up to `max_batch`,
-waiting at most `max_wait_ms` for more), drops steps whose deadline passed before they could
-start, runs encoder → CCDP → MEFA → LM step → heads batched with ragged kept counts, then each
+waiting at most `max_wait_ms` for more, never past a held step's deadline, and no longer once
+every live session is in flight or a session closes), drops steps whose deadline passed before
+they could start, runs encoder → CCDP → MEFA → LM step → heads batched with ragged kept counts, then each
 vehicle's PID controller, and resolves the callers' futures.
 
 A session has at most one operation in flight (SessionStore.acquire); a rejected request never
@@ -57,6 +58,7 @@ from .settings import ServerSettings
 log = logging.getLogger("vldrive.engine")
 
 KEEP_ANSWERS = 4            # answers a session keeps for retried steps (newest frame indices)
+_START_MARGIN_S = 0.005     # a batch-filling wait ends this long before a held frame's deadline
 
 
 def log_id(session_id: str) -> str:
@@ -182,6 +184,7 @@ class Engine:
         while not self._stopped.wait(period):
             if self.store.sweep():
                 self.metrics.live_sessions.set(len(self.store))
+                self._wake_fillers()
 
     def stop(self, timeout: float = 10.0) -> None:
         self._stopped.set()
@@ -418,6 +421,7 @@ class Engine:
             self.journal.close(session_id)            # gone for every replica
             frames = s.core.frames_seen if s is not None else -1
         self.metrics.live_sessions.set(len(self.store))
+        self._wake_fillers()
         log.info("session closed id=%s frames=%d", log_id(session_id), frames)
         return {"session_id": session_id, "closed": True}
 
@@ -517,7 +521,10 @@ class Engine:
                     self._run_text(first)
                     continue
                 batch = [first]
-                end = time.monotonic() + self.settings.max_wait_ms / 1000.0
+                # the fill wait never outlasts a held frame's deadline: a frame held for
+                # company must still start in time (max_wait_ms may exceed deadline_ms)
+                end = min(time.monotonic() + self.settings.max_wait_ms / 1000.0,
+                          self._start_by(first))
                 # waiting for more work only pays if another live session could still send
                 # a frame; a lone vehicle never waits for a batch to fill. With several
                 # workers, sessions stepping on another worker cannot join this batch.
@@ -528,6 +535,7 @@ class Engine:
                             if isinstance(self._queue[0], _TextJob):
                                 break             # keep queue order: text ops run next
                             batch.append(self._queue.popleft())
+                            end = min(end, self._start_by(batch[-1]))
                             self._inflight += 1
                             taken += 1
                             continue
@@ -542,6 +550,19 @@ class Engine:
                 with self._cond:
                     self._inflight -= taken
                     self._cond.notify_all()
+
+    def _start_by(self, job) -> float:
+        """The time.monotonic() by which a held job's batch must start: its deadline (on the
+        engine's clock) less a margin for taking the lock and building the batch."""
+        if not isinstance(job, _StepJob):
+            return float("inf")
+        return time.monotonic() + (job.deadline - self.clock()) - _START_MARGIN_S
+
+    def _wake_fillers(self) -> None:
+        """The live-session count shrank: a worker waiting for a closed or expired session's
+        frame must re-check and stop waiting."""
+        with self._cond:
+            self._cond.notify_all()
 
     def _warmup(self) -> None:
         with torch.inference_mode():

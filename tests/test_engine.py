@@ -92,7 +92,7 @@ def test_non_finite_frame_fails_alone_and_changes_nothing(text):
         ref.stop()
 
 
-def _drive(eng, n_sessions: int, n_frames: int, concurrent: bool) -> dict:
+def _drive(eng, n_sessions: int, n_frames: int, concurrent: bool, close: bool = False) -> dict:
     sids = [eng.create_session(None, instruction="Turn left at the next intersection.")
             ["session_id"] for _ in range(n_sessions)]
     out = {i: [] for i in range(n_sessions)}
@@ -101,6 +101,8 @@ def _drive(eng, n_sessions: int, n_frames: int, concurrent: bool) -> dict:
         for t in range(n_frames):
             r = eng.step(sids[i], None, step_input(t + 7 * i)).result(timeout=60)
             out[i].append((r.waypoints, r.steer, r.throttle, r.end_probability, r.batch_size))
+        if close:                  # a vehicle that is done leaves, as a real client does
+            eng.close_session(sids[i], None)
 
     if concurrent:
         ths = [threading.Thread(target=run, args=(i,)) for i in range(n_sessions)]
@@ -136,11 +138,48 @@ def test_batch_stops_waiting_once_every_session_is_in():
     # two live sessions, two workers, a 5 s batch-fill wait: a worker holding one session's
     # frame while the other session's frame runs on the other worker must not wait for a
     # frame that cannot come
-    eng = make_engine(workers=2, threads=1, max_batch=8, max_wait_ms=5000.0)
+    # frame that cannot come. The sessions close when done: a session that finishes first
+    # is gone, so the other's last frame must not wait for it either.
+    eng = make_engine(workers=2, threads=1, max_batch=8, max_wait_ms=5000.0,
+                      deadline_ms=30000.0)
     try:
-        got = _drive(eng, 2, 3, concurrent=True)
+        got = _drive(eng, 2, 3, concurrent=True, close=True)
         assert len(got[0]) == len(got[1]) == 3
         assert eng.metrics.queue_ms._sum.get() / 6 < 2500      # never the full 5 s wait
+    finally:
+        eng.stop()
+
+
+def test_batch_fill_wait_never_outlasts_a_held_frames_deadline():
+    # two live sessions, one of them idle; the fill wait (5 s) is longer than the step's
+    # deadline (0.6 s): the held frame must start in time, never be dropped for the wait
+    eng = make_engine(workers=1, max_batch=8, max_wait_ms=5000.0, deadline_ms=600.0)
+    try:
+        sids = [eng.create_session(None, instruction="Follow the road.")["session_id"]
+                for _ in range(2)]
+        for t in range(2):
+            r = eng.step(sids[0], None, step_input(t)).result(timeout=30)
+            assert r.batch_size == 1
+        assert eng.get_session(sids[0], None)["frames_seen"] == 2
+        assert eng.metrics.rejections.labels("deadline")._value.get() == 0
+    finally:
+        eng.stop()
+
+
+def test_closing_a_session_ends_a_wait_for_its_frame():
+    # one worker holds session 0's frame waiting (5 s) for session 1's; session 1 closes
+    # instead: the wait ends then, not after the full 5 s (a liveness bound, not a timing)
+    eng = make_engine(workers=1, max_batch=8, max_wait_ms=5000.0, deadline_ms=30000.0)
+    try:
+        sids = [eng.create_session(None, instruction="Follow the road.")["session_id"]
+                for _ in range(2)]
+        fut = eng.step(sids[0], None, step_input(0))
+        time.sleep(0.2)
+        assert not fut.done()                       # it is waiting for company
+        eng.close_session(sids[1], None)
+        r = fut.result(timeout=30)
+        assert r.batch_size == 1
+        assert eng.metrics.queue_ms._sum.get() < 4.0 * 1000
     finally:
         eng.stop()
 

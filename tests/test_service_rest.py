@@ -455,12 +455,29 @@ def test_lone_session_does_not_wait_for_a_batch():
 
 
 def test_deadline_exceeded_drops_step():
-    eng = make_engine(max_wait_ms=300.0, max_batch=8)
+    # the one worker is busy with another vehicle's (slowed) step, so this step cannot start
+    # within its 50 ms; no batch-fill wait (max_wait_ms=0) lets it join that batch
+    eng = make_engine(max_wait_ms=0.0, max_batch=8)
     try:
         c = TestClient(create_app(eng))
         sid = open_session(c)
-        open_session(c)                 # an idle second vehicle: the worker waits 300 ms
+        other = open_session(c)
+        encode = eng.model.encode
+
+        def slow_encode(*a, **k):
+            time.sleep(0.5)
+            return encode(*a, **k)
+        eng.model.encode = slow_encode                # an instance attribute, removed below
+        res = {}
+        th = threading.Thread(target=lambda: res.setdefault(
+            "r", c.post(f"/v1/sessions/{other}/steps", json=json_step(0))))
+        th.start()
+        while not eng.store.get(other, None).busy:
+            time.sleep(0.005)
         r = c.post(f"/v1/sessions/{sid}/steps", json=json_step(0, deadline_ms=50))
+        th.join()
+        del eng.model.encode
+        assert res["r"].status_code == 200
         _err(r, 504, "DEADLINE_EXCEEDED",
              lambda m: m.startswith("deadline_ms: step could not start before its deadline"))
         s = c.get(f"/v1/sessions/{sid}").json()
