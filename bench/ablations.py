@@ -9,8 +9,9 @@ seeds → bench/results/ablations.{md,json}.
 
 Resumable: a variant whose model is already exported is not trained again, an evaluation
 already in the JSON is not driven again (run it again after an interruption). w/o DDIA is
-plain causal attention, which has no cached serving path (vldrive.model refuses incremental
-steps for it), so its row reports the open-loop validation only.
+plain causal attention: it has no cache that stays exact as frames leave the window, so it is
+served as LMDrive serves its LLM, the window's sequence run again at every step
+(VLDrive._causal_last_hidden) — slower per step, the same closed loop.
 """
 from __future__ import annotations
 
@@ -32,7 +33,6 @@ from apps.evaluate import evaluate  # noqa: E402
 PAPER = {"full": (39.8, 49.1, 0.83), "ccdp": (35.5, 45.3, 0.78), "mefa": (35.9, 46.9, 0.81),
          "ddia": (36.3, 47.0, 0.81)}
 LABEL = {"full": "VLDrive (full)", "ccdp": "w/o CCDP", "mefa": "w/o MEFA", "ddia": "w/o DDIA"}
-SERVABLE = {"full", "ccdp", "mefa"}
 
 
 def train_variant(args, v: str) -> str:
@@ -88,8 +88,7 @@ def report(args, res: dict) -> str:
             vl = f"{val['waypoint_l1']:.3f}" if "waypoint_l1" in val else "–"
             kr = f"{val['kept_ratio']:.2f}" if "kept_ratio" in val else "–"
             if not rows:
-                why = "not served: no cached causal path" if v not in SERVABLE else "not run"
-                lines.append(f"| {LABEL[v]} | {why} | | | | | | {vl} | {kr} | {paper} |")
+                lines.append(f"| {LABEL[v]} | not run | | | | | | {vl} | {kr} | {paper} |")
                 continue
             ds = [r["model"]["ds"] for r in rows]
             lines.append(
@@ -139,8 +138,6 @@ def main(argv=None) -> int:
         model = train_variant(args, v)
         res.setdefault("val", {})[v] = val_of(args, v)
         save()
-        if v not in SERVABLE:
-            continue
         for sp in args.splits:
             for s in args.seeds:
                 done = res.setdefault("eval", {}).setdefault(v, {}).setdefault(sp, {})

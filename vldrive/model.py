@@ -7,7 +7,8 @@ Two entry points over the same weights:
 * `step` — serving: one new frame for each of several sessions, batched with ragged kept counts,
   against each session's `DriveSession` (memory bank, text and visual KV caches, controller,
   texts), a pending instruction / notice applied inside the step. Equal to `forward_clip`
-  over the same sequence (tests/test_incremental.py).
+  over the same sequence (tests/test_incremental.py). A plain causal LM (the w/o-DDIA
+  ablation) runs its window's sequence again each step instead (tests/test_ablations.py).
 
 Frame stride: the memory bank takes every frame; the LM computes every frame against its cache
 (so the newest frame is always predicted) but commits it to the cache only on stride frames.
@@ -216,9 +217,6 @@ class VLDrive(nn.Module):
                          ("speeds", speeds), ("frame_indices", frame_indices)):
             if xs is not None and len(xs) != B:
                 raise ValueError(f"{name}: {len(xs)} entries != {B} sessions")
-        if self.cfg.lm.attention != "ddia":
-            raise ValueError("lm.attention: incremental steps need 'ddia' (causal is a "
-                             "reference mode for checking against a plain LLaMA)")
         none = [None] * B
         instructions, notices = instructions or none, notices or none
         speeds, frame_indices = speeds or none, frame_indices or none
@@ -232,14 +230,19 @@ class VLDrive(nn.Module):
             memory_average(torch.stack(list(s.memory)) if s.memory else None, feats[b])
             for b, s in enumerate(sessions)])                           # (B, N, C)
         fv, _, _, counts, _, _ = self.connect(feats, mem_avg, sample=False)
-        x = torch.cat([fv[b, :n] for b, n in enumerate(counts)], dim=0)  # (Σn, H)
-        for v, n in zip(viss, counts):
-            v.check_room(n)
-        kv = StepKV(texts, viss, counts, lm.n_layers, lm.n_kv_heads, lm.head_dim, x.dtype,
-                    x.device)
-        h = self.lm.step_visual(x, counts, [v.next_pos for v in viss], kv)
-        last = torch.tensor(counts).cumsum(0) - 1
-        wp, end = self.heads(h[last])                                   # (B, K, 2), (B, 2)
+        causal = lm.attention == "causal"
+        kv = None
+        if causal:
+            h_last = self._causal_last_hidden(sessions, updates, fv, counts)   # (B, H)
+        else:
+            x = torch.cat([fv[b, :n] for b, n in enumerate(counts)], dim=0)  # (Σn, H)
+            for v, n in zip(viss, counts):
+                v.check_room(n)
+            kv = StepKV(texts, viss, counts, lm.n_layers, lm.n_kv_heads, lm.head_dim, x.dtype,
+                        x.device)
+            h = self.lm.step_visual(x, counts, [v.next_pos for v in viss], kv)
+            h_last = h[torch.tensor(counts).cumsum(0) - 1]                  # (B, H)
+        wp, end = self.heads(h_last)                                    # (B, K, 2), (B, 2)
         p_end = torch.softmax(end.float(), dim=-1)[:, 1].tolist()
         wp, end = wp.float(), end.float()
         # a session whose features or outputs are not finite is not committed: its NaN/inf
@@ -247,7 +250,8 @@ class VLDrive(nn.Module):
         # (every layer is per row, attention per session) and commit as usual.
         ok = (torch.isfinite(feats).flatten(1).all(1) & torch.isfinite(wp).flatten(1).all(1)
               & torch.isfinite(end).all(1)).tolist()
-        rows = [kv.new_rows(b) if ok[b] else None for b in range(B)]   # (L, 2, nkv, n_b, d)
+        rows = [kv.new_rows(b) if ok[b] and kv is not None else None
+                for b in range(B)]                                      # (L, 2, nkv, n_b, d)
         controls: list[tuple[Controller, ControlOutput] | None] = []
         wp_np = wp.cpu().numpy() if any(sp is not None for sp in speeds) else None
         for b, (s, sp) in enumerate(zip(sessions, speeds)):
@@ -267,11 +271,52 @@ class VLDrive(nn.Module):
             s.commit_text(updates[b])
             fired = p_end[b] > self.cfg.end_threshold
             ctrl, control = controls[b] or (None, None)
+            tokens = fv[b, :counts[b]].clone() if causal else None    # (n_b, H)
             committed, evicted = s.commit_frame(feats[b], rows[b], fired, clear_on_end, ctrl,
-                                                frame_indices[b])
+                                                frame_indices[b], tokens)
             out.append(FrameOutput(wp[b], end[b], p_end[b], fired, counts[b], committed,
                                    evicted, control=control))
         return out
+
+    def _causal_last_hidden(self, sessions: list[DriveSession], updates, fv: torch.Tensor,
+                            counts: list[int]) -> torch.Tensor:
+        """The new frame's last hidden state (B, H) under plain causal attention (w/o DDIA).
+
+        Causal attention has no cache that stays exact as frames leave the window: every later
+        token's hidden state depends on the evicted ones. So it is served as LMDrive serves its
+        LLM: each step runs the whole sequence again — the texts, the window's cached LM frames
+        (their visual tokens, kept in ``DriveSession.frames``) and the new frame — laid out as
+        `forward_clip` lays out a clip whose LM frames are exactly those (a text segment
+        right before the first LM frame that arrived at or after it). Sessions are batched
+        as left-padded clips. fv (B, K, H) the new frames' visual tokens, counts[b] kept."""
+        B, _, H = fv.shape
+        per = []
+        for b, (s, u) in enumerate(zip(sessions, updates)):
+            frames = [] if u is not None and u.restart else list(s.frames)
+            per.append(frames + [(s.frames_seen, fv[b, :counts[b]])])
+        T = max(len(f) for f in per)
+        K = max(int(e.shape[0]) for f in per for _, e in f)             # cached frames may hold more
+        clip = fv.new_zeros(B * T, K, H)                                # (B·T, K, H)
+        clip_counts = [0] * (B * T)
+        lm_frames = torch.zeros(B, T, dtype=torch.bool)
+        texts = []
+        for b, (s, u, frames) in enumerate(zip(sessions, updates, per)):
+            off = T - len(frames)                                       # left padding
+            for i, (_, e) in enumerate(frames):
+                clip[b * T + off + i, :e.shape[0]] = e
+                clip_counts[b * T + off + i] = int(e.shape[0])
+            lm_frames[b, off:] = True
+            text = u.text if u is not None else s.text
+            ids = u.text_ids if u is not None else s.text_ids
+            segs = []
+            for arrival, seg in zip(text.segment_arrivals, ids):
+                t = next((off + i for i, (a, _) in enumerate(frames) if a >= arrival), T - 1)
+                segs.append((t, list(seg)))
+            texts.append(segs)
+        x, layout, last_pos = self._build_sequences(clip, clip_counts, texts,
+                                                    lm_frames.to(fv.device))
+        h = self.lm.forward_full(x, layout, attention="causal")        # (B, L, H)
+        return h[torch.arange(B, device=h.device), last_pos[:, -1]]     # (B, H)
 
     # ------------------------------------------------------------------ training / reference
     def forward_clip(self, feats: torch.Tensor, texts: list[list[tuple[int, list[int]]]],

@@ -118,6 +118,10 @@ class DriveSession:
     memory: deque = field(default_factory=deque)        # previous ≤ Z encoder features (N, C)
     text: TextKV | None = None
     vis: VisualKV | None = None
+    # a plain causal LM (the w/o-DDIA ablation) has no exact cache as frames leave the window,
+    # so it keeps the window's LM frames as their visual tokens instead and runs the sequence
+    # again each step: (arrival = frames_seen when stepped, tokens (n, H)); DDIA leaves it empty
+    frames: deque = field(default_factory=deque)
     instruction: str = ""
     notices: list[str] = field(default_factory=list)
     text_ids: list[list[int]] = field(default_factory=list)   # token ids per text segment
@@ -143,12 +147,23 @@ class DriveSession:
         return self.frames_since_reset % self.lm_frame_stride == 0
 
     @property
+    def cached_frames(self) -> int:
+        """LM frames the next frame attends to besides itself."""
+        return len(self.frames) or self.vis.n_frames
+
+    @property
+    def cached_tokens(self) -> int:
+        return self.text.length + (sum(int(e.shape[0]) for _, e in self.frames)
+                                   or self.vis.n_tokens)
+
+    @property
     def text_length(self) -> int:
         """Text tokens in the session (instruction and notices): a notice's budget base."""
         return self.text.length
 
     def nbytes(self) -> int:
         mem = sum(t.numel() * t.element_size() for t in self.memory)
+        mem += sum(e.numel() * e.element_size() for _, e in self.frames)
         return mem + self.text.nbytes() + self.vis.nbytes()
 
     def empty_visual(self) -> VisualKV:
@@ -163,6 +178,7 @@ class DriveSession:
                          self.vehicle_id, self.seed, self.controller.copy(),
                          text=self.text.clone(), vis=self.vis.clone())
         s.memory = deque(t.clone() for t in self.memory)
+        s.frames = deque((a, e.clone()) for a, e in self.frames)
         s.instruction, s.notices = self.instruction, list(self.notices)
         s.text_ids = [list(x) for x in self.text_ids]
         s.frames_seen, s.frames_since_reset = self.frames_seen, self.frames_since_reset
@@ -194,14 +210,17 @@ class DriveSession:
             # a new instruction clears the LM's frame cache, as LMDrive clears its frame
             # buffer; the memory bank is kept
             self.vis.clear()
+            self.frames.clear()
             self.frames_since_reset = 0
 
     def commit_frame(self, feat: torch.Tensor, new_rows: torch.Tensor, end_fired: bool,
                      clear_on_end: bool, controller: Controller | None = None,
-                     frame_index: int | None = None) -> tuple[bool, int]:
+                     frame_index: int | None = None,
+                     frame_tokens: torch.Tensor | None = None) -> tuple[bool, int]:
         """Commit one stepped frame: feat (N, C) into the memory bank, its K/V new_rows
-        (n_layers, 2, nkv, n, d) into the frame cache on stride frames. Returns (committed,
-        frames evicted)."""
+        (n_layers, 2, nkv, n, d) into the frame cache on stride frames — or, for a causal LM,
+        its visual tokens frame_tokens (n, H) into ``frames``. Returns (committed, frames
+        evicted)."""
         self.memory.append(feat)
         while len(self.memory) > self.memory_frames:
             self.memory.popleft()
@@ -211,9 +230,16 @@ class DriveSession:
                                   "controller": None if controller is None
                                   else controller.state_dict(),
                                   "frame_index": frame_index},
-                                 {"feat": feat, "rows": new_rows if committed else None}))
+                                 {"feat": feat, "rows": new_rows if committed else None,
+                                  "tokens": frame_tokens if committed else None}))
         evicted = 0
-        if committed:
+        if committed and frame_tokens is not None:
+            # the same window as the cache below: at most window−1 frames besides the next
+            self.frames.append((self.frames_seen, frame_tokens))
+            while len(self.frames) > self.frame_window - 1:
+                self.frames.popleft()
+                evicted += 1
+        elif committed:
             # the next frame sees at most window−1 cached frames plus itself
             evicted = self.vis.commit(new_rows)
         self.frames_seen += 1
@@ -231,6 +257,7 @@ class DriveSession:
         instruction stays, and the next frame starts a new LM sequence. The only place this
         clearing happens."""
         self.vis.clear()
+        self.frames.clear()
         self.text.truncate(1)
         self.text_ids = self.text_ids[:1]
         self.notices = []
@@ -248,6 +275,8 @@ class DriveSession:
             tensors["text"] = self.text.buf                             # (L, 2, nkv, cap, d)
         if self.vis.buf is not None:
             tensors["vis"] = self.vis.buf                               # (L, 2, nkv, cap, d)
+        if self.frames:
+            tensors["frames"] = torch.cat([e for _, e in self.frames])  # (Σn, H)
         head = {
             "record": RECORD_VERSION,
             "n_layers": self.n_layers, "memory_frames": self.memory_frames,
@@ -260,6 +289,8 @@ class DriveSession:
             "text_arrivals": list(self.text.segment_arrivals),
             "vis_start": self.vis.start, "vis_tokens": self.vis.n_tokens,
             "vis_next_pos": self.vis.next_pos, "vis_frames": list(self.vis.frame_lengths),
+            "frame_arrivals": [a for a, _ in self.frames],
+            "frame_tokens": [int(e.shape[0]) for _, e in self.frames],
             "instruction": self.instruction, "notices": list(self.notices),
             "text_ids": [list(x) for x in self.text_ids],
             "frames_seen": self.frames_seen, "frames_since_reset": self.frames_since_reset,
@@ -284,6 +315,9 @@ class DriveSession:
         s.vis.buf = t.get("vis")
         s.vis.start, s.vis._n_tokens = h["vis_start"], h["vis_tokens"]
         s.vis.next_pos, s.vis.frame_lengths = h["vis_next_pos"], deque(h["vis_frames"])
+        if h.get("frame_tokens"):         # absent in records of builds before causal serving
+            toks = t["frames"].split(h["frame_tokens"])
+            s.frames = deque(zip(h["frame_arrivals"], toks))
         s.instruction, s.notices = h["instruction"], list(h["notices"])
         s.text_ids = [list(x) for x in h["text_ids"]]
         s.frames_seen, s.frames_since_reset = h["frames_seen"], h["frames_since_reset"]
@@ -332,14 +366,14 @@ class DriveSession:
                         ctrl = self.controller.copy()
                         ctrl.load_state_dict(d["controller"])
                     self.commit_frame(ts["feat"], ts.get("rows"), d["clear"], True, ctrl,
-                                      d["frame_index"])
+                                      d["frame_index"], ts.get("tokens"))
                 else:
                     raise ValueError(f"deltas: unknown kind {d['kind']!r}")
         finally:
             self.pending = pending
 
     def _device(self):
-        for t in (self.text.buf, self.vis.buf, *self.memory):
+        for t in (self.text.buf, self.vis.buf, *self.memory, *(e for _, e in self.frames)):
             if t is not None:
                 return t.device
         return None
