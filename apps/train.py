@@ -72,6 +72,10 @@ class TrainConfig:
     # car stop at the roundabout's entry and never go on (blocked on every exit-1 route).
     still_drop: float = 0.0
     keep_waiting: bool = False
+    # with keep_waiting: the share of the waiting frames kept (at random, per clip). An L1 fit
+    # is a (weighted) median, so keeping a share w of the waits predicts "wait" only where the
+    # expert's waits outnumber its goes 1/w to 1 on inputs alike: a decision threshold
+    wait_keep: float = 1.0
     # Encoder stage: weight of the auxiliary lane-pose loss, L1 on [lateral offset (m),
     # heading_scale · heading error (rad)] (frames whose dataset records no pose are skipped)
     lane_weight: float = 0.5
@@ -97,6 +101,8 @@ class TrainConfig:
             raise ValueError(f"val_fraction: must be in [0, 1), got {self.val_fraction}")
         if self.lr <= 0:
             raise ValueError(f"lr: must be > 0, got {self.lr}")
+        if not 0.0 <= self.wait_keep <= 1.0:
+            raise ValueError(f"wait_keep: must be in [0, 1], got {self.wait_keep}")
         for name in ("lane_weight", "heading_scale", "end_pos_weight"):
             if float(getattr(self, name)) < 0:
                 raise ValueError(f"{name}: must be >= 0, got {getattr(self, name)}")
@@ -212,8 +218,23 @@ def still_frames(speed, frames, waypoints):
     return (np.asarray(speed)[frames] < 0.3) & (np.abs(waypoints).max(axis=(1, 2)) < 1.0)
 
 
+def dropped_still_frames(speed, frames, waypoints, still_drop: float, keep_waiting: bool,
+                         wait_keep: float, rng):
+    """(T,) bool: the clip's frames left out of the waypoint loss. Standing-still frames
+    (still_frames) go with probability still_drop — with keep_waiting only the parked ones,
+    the waiting ones (still, moving on later) then go with probability 1 − wait_keep."""
+    import numpy as np
+    still = still_frames(speed, frames, waypoints)
+    u = rng.uniform(size=len(still))
+    if not keep_waiting:
+        return still & (u < still_drop)
+    parked = parked_frames(speed, frames, waypoints)
+    waiting = still & ~parked
+    return (parked & (u < still_drop)) | (waiting & (rng.uniform(size=len(still)) >= wait_keep))
+
+
 def _clip_batch(specs, store, feats_of, tok, K: int, still_drop: float = 0.0, rng=None,
-                prepend_bos: bool = False, keep_waiting: bool = False):
+                prepend_bos: bool = False, keep_waiting: bool = False, wait_keep: float = 1.0):
     """ClipSpecs → model inputs, left-padded to the longest clip."""
     import numpy as np
     import torch
@@ -229,9 +250,8 @@ def _clip_batch(specs, store, feats_of, tok, K: int, still_drop: float = 0.0, rn
         wps.append(np.concatenate([np.zeros((pad, K, 2), np.float32), w]))
         ok = v.all(axis=1)
         if still_drop > 0 and rng is not None:
-            drop = (parked_frames if keep_waiting else still_frames)(np.asarray(r.speed),
-                                                                     s.frames, w)
-            ok = ok & ~(drop & (rng.uniform(size=len(ok)) < still_drop))
+            ok = ok & ~dropped_still_frames(r.speed, s.frames, w, still_drop, keep_waiting,
+                                            wait_keep, rng)
         wvalid.append(np.concatenate([np.zeros(pad, bool), ok]))
         fvalid.append(np.arange(T) >= pad)
         lm.append(np.concatenate([np.zeros(pad, bool), s.lm]))
@@ -393,7 +413,7 @@ def train(c: TrainConfig, progress: bool = True, stop_at: int | None = None) -> 
 
         def clip_loss(specs, sample=None, drop_rng=None):
             b = _clip_batch(specs, store, feats_of, tok, K, c.still_drop, drop_rng,
-                            cfg.lm.prepend_bos, c.keep_waiting)
+                            cfg.lm.prepend_bos, c.keep_waiting, c.wait_keep)
             with torch.autocast(**amp):
                 out = model.forward_clip(b["feats"], b["texts"], lm_frames=b["lm_frames"],
                                          frame_valid=b["frame_valid"], sample=sample,

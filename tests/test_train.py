@@ -193,3 +193,21 @@ def test_parked_frames_are_only_the_ones_that_never_move_again():
     # a clip's sub-range answers for its own frames, against the whole route's future
     assert parked_frames(speed, np.arange(3, 12), still_wp[3:12]).tolist() == \
         [False] * 7 + [True] * 2
+
+
+def test_wait_keep_keeps_that_share_of_the_waiting_frames_only():
+    from apps.train import dropped_still_frames
+    # wait 0-399 (moves on later), drive 400-499, parked 500-899 (never moves again)
+    speed = np.array([0.0] * 400 + [5.0] * 100 + [0.1] * 400)
+    frames = np.arange(900)
+    wp = np.zeros((900, 5, 2))
+    wp[400:500, -1, 1] = -3.0                       # driving: targets ahead
+    rng = np.random.default_rng(0)
+    for keep, lo, hi in ((1.0, 400, 400), (0.0, 0, 0), (0.25, 60, 140)):
+        d = dropped_still_frames(speed, frames, wp, 1.0, True, keep, rng)
+        kept_waits = int((~d[:400]).sum())
+        assert lo <= kept_waits <= hi, (keep, kept_waits)
+        assert not d[400:500].any() and d[500:].all()      # driving kept, parked dropped
+    # without keep_waiting every still frame goes, whatever wait_keep says
+    d = dropped_still_frames(speed, frames, wp, 1.0, False, 0.25, rng)
+    assert d[:400].all() and d[500:].all() and not d[400:500].any()
