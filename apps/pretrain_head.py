@@ -26,6 +26,28 @@ from vldrive.config import VLDriveConfig
 from wire.instructions import INSTRUCTIONS
 
 
+class InstructionHead(nn.Module):
+    """LM-stage auxiliary head (training only): the navigation instruction in force (its id,
+    wire.instructions) read back from each LM frame's last hidden state — the state the
+    waypoint head reads.
+
+    Why: measured open loop (bench/instruction_probe.py), the LM stage alone learns the turn
+    at an intersection from the instruction (swapping "left" for "right" moves the last
+    waypoint by up to 12 m) but not the roundabout's ordinal (swapping "first exit" for
+    "third" moves it 0.1 m on average): only the few frames before the first exit need the
+    ordinal, everything after it is told by the frames themselves. Predicting the instruction
+    at every frame makes the frame's state carry what the text says (through DDIA's
+    vision → text attention), so the waypoint head has it where it is needed."""
+
+    def __init__(self, hidden: int):
+        super().__init__()
+        self.proj = nn.Linear(hidden, len(INSTRUCTIONS))
+
+    def forward(self, h: torch.Tensor) -> torch.Tensor:
+        """h (..., H) → logits (..., len(INSTRUCTIONS))."""
+        return self.proj(h)
+
+
 class CommandWaypointHead(nn.Module):
     def __init__(self, cfg: VLDriveConfig, hidden: int = 512):
         super().__init__()

@@ -76,6 +76,10 @@ class TrainConfig:
     # is a (weighted) median, so keeping a share w of the waits predicts "wait" only where the
     # expert's waits outnumber its goes 1/w to 1 on inputs alike: a decision threshold
     wait_keep: float = 1.0
+    # LM stage: weight of an auxiliary cross-entropy that reads the instruction in force (its
+    # id) back from every LM frame's last hidden state (apps.pretrain_head.InstructionHead,
+    # training only): the roundabout's "first / second / third exit" is otherwise not learned
+    instruction_weight: float = 0.0
     # Encoder stage: weight of the auxiliary lane-pose loss, L1 on [lateral offset (m),
     # heading_scale · heading error (rad)] (frames whose dataset records no pose are skipped)
     lane_weight: float = 0.5
@@ -103,7 +107,7 @@ class TrainConfig:
             raise ValueError(f"lr: must be > 0, got {self.lr}")
         if not 0.0 <= self.wait_keep <= 1.0:
             raise ValueError(f"wait_keep: must be in [0, 1], got {self.wait_keep}")
-        for name in ("lane_weight", "heading_scale", "end_pos_weight"):
+        for name in ("lane_weight", "heading_scale", "end_pos_weight", "instruction_weight"):
             if float(getattr(self, name)) < 0:
                 raise ValueError(f"{name}: must be >= 0, got {getattr(self, name)}")
         return self
@@ -240,7 +244,7 @@ def _clip_batch(specs, store, feats_of, tok, K: int, still_drop: float = 0.0, rn
     import torch
     T = max(len(s.frames) for s in specs)
     B = len(specs)
-    feats, wps, wvalid, fvalid, lm, end, texts = [], [], [], [], [], [], []
+    feats, wps, wvalid, fvalid, lm, end, texts, iid = [], [], [], [], [], [], [], []
     for s in specs:
         pad = T - len(s.frames)
         f = feats_of(s)                                                  # (t, N, C)
@@ -254,6 +258,8 @@ def _clip_batch(specs, store, feats_of, tok, K: int, still_drop: float = 0.0, rn
                                             wait_keep, rng)
         wvalid.append(np.concatenate([np.zeros(pad, bool), ok]))
         fvalid.append(np.arange(T) >= pad)
+        iid.append(np.concatenate([np.full(pad, -1, np.int64),
+                                   np.asarray(r.instruction_id[s.frames], np.int64)]))
         lm.append(np.concatenate([np.zeros(pad, bool), s.lm]))
         e = np.zeros(T, np.int64)
         e[-1] = int(s.end_label)
@@ -266,7 +272,8 @@ def _clip_batch(specs, store, feats_of, tok, K: int, still_drop: float = 0.0, rn
             "target_valid": torch.from_numpy(np.stack(wvalid)),
             "frame_valid": torch.from_numpy(np.stack(fvalid)),
             "lm_frames": torch.from_numpy(np.stack(lm)),
-            "end_labels": torch.from_numpy(np.stack(end)), "texts": texts, "B": B}
+            "end_labels": torch.from_numpy(np.stack(end)), "texts": texts, "B": B,
+            "instruction_id": torch.from_numpy(np.stack(iid))}
 
 
 # --- the loop --------------------------------------------------------------------------------
@@ -319,6 +326,9 @@ def train(c: TrainConfig, progress: bool = True, stop_at: int | None = None) -> 
     cfg = model.cfg
     model.train()
     head = CommandWaypointHead(cfg) if c.stage == "encoder" else None
+    if c.stage == "lm" and c.instruction_weight > 0:
+        from .pretrain_head import InstructionHead
+        head = InstructionHead(cfg.lm.hidden)
 
     # data
     from vldrive.sensors import SensorCodec
@@ -410,6 +420,8 @@ def train(c: TrainConfig, progress: bool = True, stop_at: int | None = None) -> 
             def feats_of(s):
                 return cache.clip(s.route_no, s.frames)
         params = [p for p in model.parameters() if p.requires_grad]
+        if head is not None:
+            params += list(head.parameters())
 
         def clip_loss(specs, sample=None, drop_rng=None):
             b = _clip_batch(specs, store, feats_of, tok, K, c.still_drop, drop_rng,
@@ -420,12 +432,28 @@ def train(c: TrainConfig, progress: bool = True, stop_at: int | None = None) -> 
                                          lm_only=True, fused=True)
             terms = vldrive_loss(out, b["waypoints"], b["end_labels"], cfg,
                                  frame_valid=b["frame_valid"] & b["target_valid"])
+            b["instr_correct"] = None
+            if head is not None:
+                # the instruction in force, at every LM frame that has one
+                ids = b["instruction_id"]                                   # (B, T)
+                sup = out.lm_frames & b["frame_valid"] & (ids >= 0)
+                logits = head(out.hidden.float())                           # (B, T, n_ids)
+                ce = torch.nn.functional.cross_entropy(
+                    logits.reshape(-1, logits.shape[-1]), ids.clamp(min=0).reshape(-1),
+                    reduction="none").reshape(ids.shape)
+                instr = (ce * sup).sum() / sup.sum().clamp(min=1)
+                terms.total = terms.total + c.instruction_weight * instr
+                b["instr_loss"] = instr
+                b["instr_correct"] = ((logits.argmax(-1) == ids) & sup).sum(), sup.sum()
             return terms, out, b
 
         def train_loss():
-            terms, _, _ = clip_loss([sampler.sample(rng) for _ in range(c.batch)],
+            terms, _, b = clip_loss([sampler.sample(rng) for _ in range(c.batch)],
                                     drop_rng=rng)
-            return terms.total, terms.as_floats()
+            parts = terms.as_floats()
+            if head is not None:
+                parts["instruction"] = float(b["instr_loss"].detach())
+            return terms.total, parts
 
         val_clips = vsampler.fixed(c.val_items, seed=12345) if vsampler else []
 
@@ -434,6 +462,7 @@ def train(c: TrainConfig, progress: bool = True, stop_at: int | None = None) -> 
             model.eval()
             l1s, acc, keep, n_end = [], [], [], 0
             tp = fp = fn = 0
+            ic = it = 0
             for s in range(0, len(val_clips), 8):
                 terms, out, b = clip_loss(val_clips[s:s + 8], sample=False)
                 sup = (out.lm_frames & b["frame_valid"] & b["target_valid"])
@@ -451,6 +480,8 @@ def train(c: TrainConfig, progress: bool = True, stop_at: int | None = None) -> 
                 fn += int((~fired & truth & sup).sum())
                 fv = b["frame_valid"] & out.connected
                 keep.append(float((out.keep.float().mean(-1) * fv).sum() / fv.sum()))
+                if b["instr_correct"] is not None:
+                    ic, it = ic + int(b["instr_correct"][0]), it + int(b["instr_correct"][1])
             model.train()
             return {"waypoint_l1": float(np.mean(l1s)) if l1s else float("nan"),
                     "end_acc": float(np.mean(acc)) if acc else float("nan"),
@@ -459,7 +490,9 @@ def train(c: TrainConfig, progress: bool = True, stop_at: int | None = None) -> 
                     "end_recall": tp / (tp + fn) if tp + fn else float("nan"),
                     "end_fired": tp + fp,
                     "kept_ratio": float(np.mean(keep)) if keep else float("nan"),
-                    "keep_target": cfg.pruning.keep_ratio}
+                    "keep_target": cfg.pruning.keep_ratio,
+                    **({"instruction_acc": ic / it if it else float("nan")}
+                       if head is not None else {})}
 
     opt = torch.optim.AdamW(params, lr=c.lr, weight_decay=c.weight_decay, betas=(0.9, 0.95))
     step, history = 0, {"train": [], "val": []}

@@ -211,3 +211,27 @@ def test_wait_keep_keeps_that_share_of_the_waiting_frames_only():
     # without keep_waiting every still frame goes, whatever wait_keep says
     d = dropped_still_frames(speed, frames, wp, 1.0, False, 0.25, rng)
     assert d[:400].all() and d[500:].all() and not d[400:500].any()
+
+
+def test_lm_stage_instruction_head_learns_resumes_and_stays_out_of_the_export(root, tmp_path):
+    """`--instruction-weight 1`: the auxiliary instruction read-back is trained (its loss
+    falls, validation reports its accuracy), is checkpointed and resumed with the rest, and
+    the exported serving checkpoint is exactly the model without it."""
+    enc = train(_tc(root, tmp_path / "enc", "tiny-encoder", steps=2), progress=False)
+    kw = dict(init=enc["out"], steps=16, val_every=8, ckpt_every=8, instruction_weight=1.0)
+    res = train(_tc(root, tmp_path / "lm", "tiny-lm", **kw), progress=False)
+    hist = json.loads((tmp_path / "lm" / "history.json").read_text())
+    ins = [r["instruction"] for r in hist["train"]]
+    assert np.mean(ins[-4:]) < np.mean(ins[:4]) < 4.5          # from ~ln(65)
+    assert 0.0 <= hist["val"][-1]["instruction_acc"] <= 1.0
+    model, _ = load_checkpoint(res["out"])
+    plain = train(_tc(root, tmp_path / "lm0", "tiny-lm", init=enc["out"], steps=1,
+                      val_every=1, ckpt_every=1), progress=False)
+    ref, _ = load_checkpoint(plain["out"])
+    assert set(model.state_dict()) == set(ref.state_dict())      # no head in the export
+    a = tmp_path / "lm_a"
+    train(_tc(root, a, "tiny-lm", **kw), progress=False, stop_at=8)
+    train(_tc(root, a, "tiny-lm", **kw), progress=False)
+    h_a = json.loads((a / "history.json").read_text())["train"]
+    np.testing.assert_allclose([r["loss"] for r in h_a], [r["loss"] for r in hist["train"]],
+                               rtol=1e-3, atol=1e-5)

@@ -59,6 +59,8 @@ class ClipOutput:
     reconstruction: torch.Tensor | None   # (B, T, N, C) when the reconstruction branch ran
     connected: torch.Tensor | None = None  # (B, T) frames that went through the connector
                                            # (keep / reconstruction meaningful); None = all
+    hidden: torch.Tensor | None = None     # (B, T, H) the LM's last hidden state per frame
+                                           # (the heads' input; training's auxiliary heads)
 
 
 class VLDrive(nn.Module):
@@ -372,7 +374,7 @@ class VLDrive(nn.Module):
         return ClipOutput(wp, end, lm_frames, mask.reshape(B, T, N),
                           log_probs.reshape(B, T, N, 2), feats,
                           None if rec is None else rec.reshape(B, T, N, C),
-                          lm_frames if lm_only else None)
+                          lm_frames if lm_only else None, h_last)
 
     def _build_sequences(self, fv: torch.Tensor, counts: list[int], texts, lm_frames):
         """Lay out text segments and LM frames' visual tokens per clip, in insertion order

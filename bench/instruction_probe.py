@@ -1,0 +1,170 @@
+"""Does the model's driving depend on what the instruction says? An open-loop counterfactual.
+
+For the junction routes of a dataset (intersection left / right / straight, roundabout exits
+1–3), each route's recorded frames are stepped through the serving path (`VLDrive.step`, the
+frame stride and window as served, features from the feature cache of the model's own
+encoder) once per instruction of its family — the true one and the others ("turn left" on a
+right-turn route, "second exit" on a first-exit route…) — and every frame's predicted
+waypoints are compared with the expert's. A model that reads the instruction predicts the
+expert's manoeuvre best under the true instruction; one that ignores it predicts the same
+whatever it is told. Reported per scenario: the waypoint L1 under each instruction, the
+share of manoeuvre frames whose best instruction (lowest L1) is the true one, and how far the
+predictions move with the instruction (mean / max of the last waypoint's displacement).
+
+    .venv/bin/python bench/instruction_probe.py --checkpoint .cache/model/out2 \\
+        --data .cache/model/data [--routes 6] [--val-only] [--out bench/results/probe-NAME]
+"""
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import os
+import sys
+import time
+
+import numpy as np
+import torch
+
+ROOT = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..")
+sys.path.insert(0, ROOT)
+
+from apps.data.features import FeatureCache, encoder_hash  # noqa: E402
+from apps.data.frames import FrameStore  # noqa: E402
+from vldrive.checkpoint import load_checkpoint  # noqa: E402
+
+# one plain wording per manoeuvre of a family (the simulator's generator has paraphrases;
+# these are among them)
+FAMILIES = {
+    "intersection": {"intersection-left": "Turn left at the next intersection.",
+                     "intersection-right": "Turn right at the next intersection.",
+                     "intersection-straight": "Go straight at the next intersection."},
+    "roundabout": {"roundabout-exit-1": "Take the first exit at the roundabout.",
+                   "roundabout-exit-2": "Take the second exit at the roundabout.",
+                   "roundabout-exit-3": "Take the third exit at the roundabout."},
+}
+
+
+def _is_val(route: str, fraction: float = 0.1) -> bool:
+    h = int(hashlib.sha1(route.encode()).hexdigest()[:8], 16)
+    return (h % 10000) < fraction * 10000
+
+
+def find_cache(data: str, model) -> FeatureCache:
+    h = encoder_hash(model.encoder)
+    root = os.path.join(data, ".vldrive")
+    for d in sorted(os.listdir(root)):
+        if d.startswith("features-") and d.endswith(h):
+            return FeatureCache(os.path.join(root, d))
+    raise SystemExit(f"no feature cache for encoder {h} under {root}: train an LM stage on "
+                     f"this encoder first (it builds the cache)")
+
+
+@torch.no_grad()
+def drive(model, tok, feats: torch.Tensor, instruction: str, n: int) -> np.ndarray:
+    """Step frames 0…n−1 under one instruction → predicted waypoints (n, K, 2)."""
+    st = model.new_session()
+    model.set_instruction(st, model.check_text(instruction, "instruction", tok))
+    out = []
+    for t in range(n):
+        r = model.step([st], feats[t:t + 1], clear_on_end=False)[0]
+        out.append(r.waypoints.float().numpy())
+    return np.stack(out)
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--checkpoint", required=True)
+    p.add_argument("--data", required=True)
+    p.add_argument("--routes", type=int, default=6, help="routes per scenario")
+    p.add_argument("--val-only", action="store_true", help="validation routes only")
+    p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--out", default=None, help="write OUT.md / OUT.json")
+    args = p.parse_args(argv)
+    torch.set_num_threads(args.threads)
+    model, tok = load_checkpoint(args.checkpoint)
+    model.eval()
+    store = FrameStore(os.path.join(args.data, ".vldrive", next(
+        d for d in sorted(os.listdir(os.path.join(args.data, ".vldrive")))
+        if d.startswith("frames-"))))
+    cache = find_cache(args.data, model)
+    res = {}
+    t0 = time.perf_counter()
+    for fam, scen in FAMILIES.items():
+        for true_s in scen:
+            names = [r.name for r in store.routes if r.name.startswith(true_s + "/")
+                     and (not args.val_only or _is_val(r.name))][:args.routes]
+            rows = []
+            for name in names:
+                i = store.route_no[name]
+                r = store.routes[i]
+                # the first navigation instruction's frames (the manoeuvre)
+                ids = np.asarray(r.instruction_id)
+                n = int(np.argmax(ids != ids[0])) if (ids != ids[0]).any() else r.n
+                feats = cache.clip(i, np.arange(n))                     # (n, N, C)
+                target = np.asarray(r.waypoints[:n])                    # (n, K, 2)
+                valid = np.asarray(r.waypoint_valid[:n]).all(1)
+                preds = {s: drive(model, tok, feats, text, n) for s, text in scen.items()}
+                l1 = {s: np.abs(pr - target).mean(axis=(1, 2)) for s, pr in preds.items()}
+                # manoeuvre frames: where the family's manoeuvres disagree with each other in
+                # the expert's future (the true target is far from straight ahead laterally)
+                lat = np.abs(target[:, -1, 0])
+                man = valid & (lat > 1.0)
+                best = np.argmin(np.stack([l1[s] for s in scen]), axis=0)
+                true_k = list(scen).index(true_s)
+                disp = [np.linalg.norm(preds[s][:, -1] - preds[true_s][:, -1], axis=-1)
+                        for s in scen if s != true_s]
+                rows.append({"route": name, "frames": n, "manoeuvre_frames": int(man.sum()),
+                             "l1": {s: float(v[valid].mean()) for s, v in l1.items()},
+                             "l1_manoeuvre": {s: float(v[man].mean()) if man.any() else None
+                                              for s, v in l1.items()},
+                             "true_best_share": float((best[man] == true_k).mean())
+                             if man.any() else None,
+                             "disp_mean": float(np.mean([d.mean() for d in disp])),
+                             "disp_max": float(np.max([d.max() for d in disp]))})
+                print(f"[probe] {name}: n={n} man={int(man.sum())} "
+                      f"L1 " + " ".join(f"{s.split('-', 1)[1]}={rows[-1]['l1'][s]:.2f}"
+                                        for s in scen)
+                      + f" true-best {rows[-1]['true_best_share']} disp "
+                        f"{rows[-1]['disp_mean']:.2f}/{rows[-1]['disp_max']:.2f} m", flush=True)
+            res[true_s] = rows
+    wall = time.perf_counter() - t0
+
+    lines = [f"# Instruction probe: `{args.checkpoint}`\n",
+             f"`python bench/instruction_probe.py {' '.join(sys.argv[1:])}` ({wall:.0f} s). "
+             "Open loop over recorded expert frames, served stride and window. L1: mean "
+             "waypoint L1 (m) against the expert under each instruction of the family (the "
+             "route's own one in bold), over the frames where the expert's last waypoint is "
+             "more than 1 m off straight ahead (the manoeuvre); true best: share of those frames "
+             "where the true instruction's prediction is the closest; displacement: how far "
+             "the last predicted waypoint moves when the instruction is swapped.\n",
+             "| scenario | routes | " + "L1 under each instruction (manoeuvre frames) | "
+             "true best | displacement mean / max (m) |", "|---|---:|---|---:|---:|"]
+    for true_s, rows in res.items():
+        if not rows:
+            continue
+        scen = next(sc for sc in FAMILIES.values() if true_s in sc)
+        cells = []
+        for s in scen:
+            vals = [r["l1_manoeuvre"][s] for r in rows if r["l1_manoeuvre"][s] is not None]
+            v = f"{np.mean(vals):.2f}" if vals else "–"
+            cells.append(f"{'**' if s == true_s else ''}{s.split('-', 1)[1]} {v}"
+                         f"{'**' if s == true_s else ''}")
+        tb = [r["true_best_share"] for r in rows if r["true_best_share"] is not None]
+        lines.append(f"| {true_s} | {len(rows)} | {' · '.join(cells)} | "
+                     f"{np.mean(tb):.2f} | {np.mean([r['disp_mean'] for r in rows]):.2f} / "
+                     f"{np.max([r['disp_max'] for r in rows]):.2f} |")
+    text = "\n".join(lines) + "\n"
+    print(text)
+    if args.out:
+        os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
+        with open(args.out + ".md", "w") as f:
+            f.write(text)
+        with open(args.out + ".json", "w") as f:
+            json.dump(res, f, indent=1)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
