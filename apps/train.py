@@ -57,6 +57,8 @@ class TrainConfig:
     val_items: int = 256               # frames (encoder) or clips (lm) in the validation set
     ckpt_every: int = 500
     clip_frames: int = 80              # sensor frames per clip (40 LM frames at stride 2)
+    lm_frame_stride: int = 0           # set the model's LM frame stride (0: keep the config's):
+                                       # the window then spans frame_window × stride frames
     frame_window: int = 0              # set the model's LM frame window (0: keep the config's);
                                        # a model should not serve more LM frames than it saw
     p_end: float = 0.25
@@ -320,6 +322,8 @@ def train(c: TrainConfig, progress: bool = True, stop_at: int | None = None) -> 
                                                  model.cfg.pruning)
     if c.frame_window:
         model.cfg.frame_window = int(c.frame_window)
+    if c.lm_frame_stride:
+        model.cfg.lm_frame_stride = int(c.lm_frame_stride)
     if c.end_pos_weight:
         model.cfg.loss.end_pos_weight = float(c.end_pos_weight)
     model.cfg.validate()

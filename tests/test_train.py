@@ -160,17 +160,21 @@ def test_bad_config_names_the_field(root, tmp_path):
 
 
 def test_lm_stage_ablation_and_end_weight_reach_the_exported_model(root, tmp_path):
-    """`--ablate ccdp,mefa --end-pos-weight 5`: trained as the ablated model (every token kept,
-    no reconstruction branch), exported with both in its config, and it serves."""
+    """`--ablate ccdp,mefa --end-pos-weight 5 --lm-frame-stride 3`: trained as the ablated
+    model (every token kept, no reconstruction branch), exported with all three in its config,
+    and it serves."""
     enc = train(_tc(root, tmp_path / "enc", "tiny-encoder", steps=2), progress=False)
     res = train(_tc(root, tmp_path / "lm", "tiny-lm", init=enc["out"], steps=4, val_every=4,
-                    ckpt_every=4, ablate="ccdp,mefa", end_pos_weight=5.0), progress=False)
+                    ckpt_every=4, ablate="ccdp,mefa", end_pos_weight=5.0, lm_frame_stride=3),
+                progress=False)
     v = json.loads((tmp_path / "lm" / "history.json").read_text())["val"][-1]
     assert v["kept_ratio"] == 1.0
     model, tok = load_checkpoint(res["out"])
     c = model.cfg
     assert (c.pruning.enabled, c.mefa.enabled, c.loss.end_pos_weight) == (False, False, 5.0)
+    assert c.lm_frame_stride == 3
     st = model.new_state()
+    assert st.lm_frame_stride == 3                    # what a served session defaults to
     model.set_instruction(st, tok.encode("Turn left at the next intersection."))
     from vldrive.synthetic import synthetic_sensors
     with torch.no_grad():
