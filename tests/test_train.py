@@ -63,6 +63,10 @@ def test_feature_cache_equals_the_encoder(root, cfg):
     with torch.no_grad():                       # other weights → another cache
         enc.velocity_fc.bias.add_(1.0)
     assert build_feature_cache(store, enc, lut, progress=False).key != cache.key
+    # … and another compute dtype as well: bf16 features are not the fp32 ones
+    bf = build_feature_cache(store, enc, lut, dtype=torch.bfloat16, progress=False)
+    fp = build_feature_cache(store, enc, lut, progress=False)
+    assert bf.key != fp.key and bf.path != fp.path
 
 
 def test_encoder_stage_lowers_loss_and_resumes(root, tmp_path):

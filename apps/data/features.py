@@ -4,8 +4,8 @@ With the encoder frozen (the paper's setting: LMDrive's encoder, pre-trained, is
 while the connector and the LM train), each frame's features are a constant, so training the
 rest reads them instead of re-running the encoder every epoch: per route
 ``<cache>/<route_key>/features.npy`` (n, N, C) float16 next to a ``meta.json``, keyed by the
-frame store's key and a hash of the encoder's weights — another encoder, or the same one after
-more training, gets a cache of its own.
+frame store's key, a hash of the encoder's weights and the compute dtype — another encoder, the
+same one after more training, or another dtype gets a cache of its own.
 """
 from __future__ import annotations
 
@@ -35,7 +35,10 @@ def build_feature_cache(store: FrameStore, encoder: torch.nn.Module, lut: np.nda
                         progress: bool = True) -> "FeatureCache":
     """Encode every frame of ``store`` once with ``encoder`` (eval mode); reuse routes already
     cached under the same key."""
-    key = f"{store.key}-{encoder_hash(encoder)}"
+    # the compute dtype is part of the key: bf16 and fp32 features differ (~1e-2), and a run
+    # must never read the other's (bf16, the training default, keeps the key it always had)
+    key = f"{store.key}-{encoder_hash(encoder)}" + ("" if dtype == torch.bfloat16 else
+                                                    f"-{str(dtype).removeprefix('torch.')}")
     out = out or os.path.join(os.path.dirname(store.path), f"features-{key}")
     os.makedirs(out, exist_ok=True)
     was_training = encoder.training
