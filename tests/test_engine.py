@@ -280,3 +280,30 @@ def test_text_validated_once_budget_counts_the_session_text():
         assert s["cached_tokens"] >= len(tok.encode("Stop.")) + nn
     finally:
         eng.stop()
+
+
+def test_a_causal_model_serves_through_the_engine_batched_as_alone():
+    """The w/o-DDIA ablation (plain causal attention, its window's sequence run again each
+    step) behind the real engine: batched sessions answer as each alone, and the session's
+    summary counts the LM frames it keeps."""
+    from vldrive.config import ablate
+    alone = make_engine(max_batch=1)
+    multi = make_engine(max_batch=4, max_wait_ms=50.0)
+    try:
+        for e in (alone, multi):
+            ablate(e.model.cfg, "ddia")
+        ref = _drive(alone, 3, 5, concurrent=False)
+        got = _drive(multi, 3, 5, concurrent=True)
+        for i in ref:
+            for (wa, sa, ta, pa, _), (wb, sb, tb, pb, _) in zip(ref[i], got[i]):
+                np.testing.assert_allclose(np.asarray(wb), np.asarray(wa), atol=1e-4, rtol=0)
+                assert abs(sa - sb) < 1e-4 and abs(ta - tb) < 1e-4 and abs(pa - pb) < 1e-4
+        assert max(b for i in got for *_, b in got[i]) > 1
+        sid = multi.create_session(None, instruction="Follow the road.")["session_id"]
+        for t in range(5):
+            multi.step(sid, None, step_input(t)).result(timeout=60)
+        s = multi.get_session(sid, None)
+        assert s["frames_seen"] == 5 and s["cached_frames"] == 3       # stride 2: 0, 2, 4
+    finally:
+        alone.stop()
+        multi.stop()
