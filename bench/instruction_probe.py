@@ -17,7 +17,6 @@ predictions move with the instruction (mean / max of the last waypoint's displac
 from __future__ import annotations
 
 import argparse
-import hashlib
 import json
 import os
 import sys
@@ -31,6 +30,7 @@ sys.path.insert(0, ROOT)
 
 from apps.data.features import FeatureCache, encoder_hash  # noqa: E402
 from apps.data.frames import FrameStore  # noqa: E402
+from apps.train import TrainConfig, _is_val  # noqa: E402  (training's validation split)
 from vldrive.checkpoint import load_checkpoint  # noqa: E402
 
 # one plain wording per manoeuvre of a family (the simulator's generator has paraphrases;
@@ -43,11 +43,6 @@ FAMILIES = {
                    "roundabout-exit-2": "Take the second exit at the roundabout.",
                    "roundabout-exit-3": "Take the third exit at the roundabout."},
 }
-
-
-def _is_val(route: str, fraction: float = 0.1) -> bool:
-    h = int(hashlib.sha1(route.encode()).hexdigest()[:8], 16)
-    return (h % 10000) < fraction * 10000
 
 
 def find_cache(data: str, model) -> FeatureCache:
@@ -94,7 +89,7 @@ def main(argv=None) -> int:
     for fam, scen in FAMILIES.items():
         for true_s in scen:
             names = [r.name for r in store.routes if r.name.startswith(true_s + "/")
-                     and (not args.val_only or _is_val(r.name))][:args.routes]
+                     and (not args.val_only or _is_val(r.name, TrainConfig.val_fraction))][:args.routes]
             rows = []
             for name in names:
                 i = store.route_no[name]
