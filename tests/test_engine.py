@@ -150,13 +150,17 @@ def test_batch_stops_waiting_once_every_session_is_in():
         eng.stop()
 
 
+def _sessions(eng, n: int) -> list[str]:
+    return [eng.create_session(None, instruction="Follow the road.")["session_id"]
+            for _ in range(n)]
+
+
 def test_batch_fill_wait_never_outlasts_a_held_frames_deadline():
     # two live sessions, one of them idle; the fill wait (5 s) is longer than the step's
     # deadline (0.6 s): the held frame must start in time, never be dropped for the wait
     eng = make_engine(workers=1, max_batch=8, max_wait_ms=5000.0, deadline_ms=600.0)
     try:
-        sids = [eng.create_session(None, instruction="Follow the road.")["session_id"]
-                for _ in range(2)]
+        sids = _sessions(eng, 2)
         for t in range(2):
             r = eng.step(sids[0], None, step_input(t)).result(timeout=30)
             assert r.batch_size == 1
@@ -171,8 +175,7 @@ def test_closing_a_session_ends_a_wait_for_its_frame():
     # instead: the wait ends then, not after the full 5 s (a liveness bound, not a timing)
     eng = make_engine(workers=1, max_batch=8, max_wait_ms=5000.0, deadline_ms=30000.0)
     try:
-        sids = [eng.create_session(None, instruction="Follow the road.")["session_id"]
-                for _ in range(2)]
+        sids = _sessions(eng, 2)
         fut = eng.step(sids[0], None, step_input(0))
         time.sleep(0.2)
         assert not fut.done()                       # it is waiting for company

@@ -454,6 +454,18 @@ def test_lone_session_does_not_wait_for_a_batch():
         eng.stop()
 
 
+def _step_in_flight(c, eng, sid):
+    """Post a step for ``sid`` from a thread and return once the engine has it in flight:
+    (the thread, a dict that gets the response as "r")."""
+    res = {}
+    th = threading.Thread(target=lambda: res.setdefault(
+        "r", c.post(f"/v1/sessions/{sid}/steps", json=json_step(0))))
+    th.start()
+    while not eng.store.get(sid, None).busy:
+        time.sleep(0.005)
+    return th, res
+
+
 def test_deadline_exceeded_drops_step():
     # the one worker is busy with another vehicle's (slowed) step, so this step cannot start
     # within its 50 ms; no batch-fill wait (max_wait_ms=0) lets it join that batch
@@ -468,12 +480,7 @@ def test_deadline_exceeded_drops_step():
             time.sleep(0.5)
             return encode(*a, **k)
         eng.model.encode = slow_encode                # an instance attribute, removed below
-        res = {}
-        th = threading.Thread(target=lambda: res.setdefault(
-            "r", c.post(f"/v1/sessions/{other}/steps", json=json_step(0))))
-        th.start()
-        while not eng.store.get(other, None).busy:
-            time.sleep(0.005)
+        th, res = _step_in_flight(c, eng, other)
         r = c.post(f"/v1/sessions/{sid}/steps", json=json_step(0, deadline_ms=50))
         th.join()
         del eng.model.encode
@@ -494,12 +501,7 @@ def test_drain_refuses_new_sessions_and_finishes_inflight():
         c = TestClient(create_app(eng))
         sid = open_session(c)
         open_session(c)                 # an idle second vehicle: the worker waits to batch
-        res = {}
-        th = threading.Thread(target=lambda: res.setdefault(
-            "r", c.post(f"/v1/sessions/{sid}/steps", json=json_step(0))))
-        th.start()
-        while not eng.store.get(sid, None).busy:
-            time.sleep(0.005)
+        th, res = _step_in_flight(c, eng, sid)
         assert eng.drain(timeout=10.0)
         th.join()
         assert res["r"].status_code == 200               # the in-flight step finished
