@@ -5,9 +5,14 @@ seeds → bench/results/ablations.{md,json}.
 
     .venv/bin/python bench/ablations.py --data .cache/model/data \\
         --encoder .cache/model/encoder/model [--work .cache/ablations] [--recipe mini-lm] \\
-        [--steps N] [--variants full ccdp mefa ddia] [--splits tiny short] [--seeds 3 4 5]
+        [--steps N] [--variants full ccdp mefa ddia] [--splits tiny short] [--seeds 3 4 5] \\
+        [--train-args "--instruction-weight 0.5"] [--jobs 2] [--jobs-while-training 1]
+        [--report-only]
 
-Resumable: a variant whose model is already exported is not trained again, an evaluation
+Each closed-loop run is its own `vldrive eval --json` process on one torch thread; while a
+row trains, --jobs-while-training runs of the rows already trained go on beside it. A row's
+run copied into --work from elsewhere (a candidate trained by the same command) is reused and
+named as such in the report. Resumable: a variant whose model is already exported is not trained again, an evaluation
 already in the JSON is not driven again (run it again after an interruption). w/o DDIA is
 plain causal attention: it has no cache that stays exact as frames leave the window, so it is
 served as LMDrive serves its LLM, the window's sequence run again at every step
@@ -19,6 +24,7 @@ import argparse
 import json
 import os
 import platform
+import shlex
 import statistics
 import subprocess
 import sys
@@ -27,7 +33,6 @@ import time
 ROOT = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..")
 sys.path.insert(0, ROOT)
 
-from apps.evaluate import evaluate  # noqa: E402
 
 # paper Table 3 (LangAuto, mean ± std of 3 runs): DS, RC, IS
 PAPER = {"full": (39.8, 49.1, 0.83), "ccdp": (35.5, 45.3, 0.78), "mefa": (35.9, 46.9, 0.81),
@@ -35,22 +40,30 @@ PAPER = {"full": (39.8, 49.1, 0.83), "ccdp": (35.5, 45.3, 0.78), "mefa": (35.9, 
 LABEL = {"full": "VLDrive (full)", "ccdp": "w/o CCDP", "mefa": "w/o MEFA", "ddia": "w/o DDIA"}
 
 
-def train_variant(args, v: str) -> str:
-    out = os.path.join(args.work, v)
-    model = os.path.join(out, "model")
-    if os.path.isfile(os.path.join(model, "config.json")):
-        return model
+def train_cmd(args, v: str) -> list[str]:
     cmd = [sys.executable, "-m", "apps.cli", "train", "--recipe", args.recipe, "--data",
-           args.data, "--out", out, "--seed", "0", "--init", args.encoder, "--no-progress"]
+           args.data, "--out", os.path.join(args.work, v), "--seed", "0", "--init",
+           args.encoder, "--no-progress", *shlex.split(args.train_args)]
     if v != "full":
         cmd += ["--ablate", v]
     if args.steps:
         cmd += ["--steps", str(args.steps)]
-    print("[ablations]", " ".join(cmd), flush=True)
-    t0 = time.perf_counter()
-    subprocess.run(cmd, cwd=ROOT, check=True, env=dict(os.environ, OMP_WAIT_POLICY="PASSIVE"))
-    print(f"[ablations] {v}: trained in {time.perf_counter() - t0:.0f} s", flush=True)
-    return model
+    if args.train_threads:
+        cmd += ["--threads", str(args.train_threads)]
+    return cmd
+
+
+def model_of(args, v: str) -> str | None:
+    model = os.path.join(args.work, v, "model")
+    return model if os.path.isfile(os.path.join(model, "config.json")) else None
+
+
+def eval_cmd(args, split: str, seed: int, model: str | None) -> list[str]:
+    """One closed-loop run as its own process (one torch thread: two of them in parallel use
+    the two cores better than one run on two threads, evaluate.DEFAULT_THREADS)."""
+    cmd = [sys.executable, "-m", "apps.cli", "eval", "--split", split, "--seed", str(seed),
+           "--json", "--no-floor", "--threads", "1"]
+    return cmd + (["--checkpoint", model, "--no-expert"] if model else ["--no-model"])
 
 
 def val_of(args, v: str) -> dict:
@@ -67,43 +80,94 @@ def _ms(xs):
         f"{statistics.mean(xs):.2f} ± {sd:.2f}"
 
 
+def _ratio(res: dict, sp: str, s: str, r: dict):
+    ex = res.get("expert", {}).get(sp, {}).get(s)
+    return r["model"]["ds"] / ex["ds"] if ex and ex["ds"] > 0 else None
+
+
+def _match(rows: list[dict], key: str) -> str:
+    """Pooled over seeds: the share of junction routes left as instructed."""
+    n = sum(r["model"].get(key.replace("match", "routes"), 0) for r in rows)
+    if not n:
+        return "–"
+    hit = sum(r["model"][key] * r["model"][key.replace("match", "routes")] for r in rows
+              if r["model"].get(key) is not None)
+    return f"{hit / n:.0%} ({round(hit)}/{n})"
+
+
 def report(args, res: dict) -> str:
-    lines = [f"# Ablations in closed loop (paper Table 3)\n",
-             f"Produced by `python bench/ablations.py {' '.join(sys.argv[1:])}` on "
+    full_cmd = " ".join(train_cmd(args, "full")[1:]).replace(f"--out {args.work}/full ", "")
+    lines = ["# Ablations in closed loop (paper Table 3)\n",
+             f"Produced by `python bench/ablations.py {shlex.join(res.get('argv', sys.argv[1:]))}` on "
              f"{platform.machine()}, {os.cpu_count()} cores, {time.strftime('%Y-%m-%d')}: the "
-             f"LM stage (recipe `{args.recipe}`{f', {args.steps} steps' if args.steps else ''}) "
-             f"on the frozen encoder `{args.encoder}`, same data and seed for every row; "
-             f"suite seeds {', '.join(map(str, args.seeds))} (mean ± std over seeds).\n"]
+             f"LM stage (recipe `{args.recipe}`{f', {args.steps} steps' if args.steps else ''}"
+             f"{f', `{args.train_args}`' if args.train_args else ''}) "
+             f"on the frozen encoder `{args.encoder}`, same data and seed for every row "
+             f"(`python {full_cmd} [--ablate ccdp|mefa|ddia]`); "
+             f"suite seeds {', '.join(map(str, args.seeds))} (mean ± std over seeds; match "
+             f"rates and counts pooled over seeds). Expert DS is the same simulator's "
+             f"reference driver on the same routes.\n"]
+    for v in args.variants:  # a run reused from elsewhere (same command, another --out)
+        tj = os.path.join(args.work, v, "ckpt", "trainer.json")
+        if os.path.isfile(tj):
+            with open(tj) as f:
+                c = json.load(f)["config"]
+            if os.path.normpath(c["out"]) != os.path.normpath(os.path.join(args.work, v)):
+                lines.append(f"{LABEL[v]}: the run `{c['out']}` (copied in; its recorded "
+                             f"configuration: {c['steps']} steps, init `{c['init']}`, "
+                             f"ablate `{c['ablate'] or 'none'}`, instruction weight "
+                             f"{c.get('instruction_weight', 0.0)}, seed {c['seed']}).\n")
     for sp in args.splits:
         lines += [f"\n## {sp} split\n",
                   "| variant | DS | RC | IS | model / expert DS | completed | collisions | "
+                  "turn match | exit match | end flag fired (mid-manoeuvre) | "
                   "val waypoint L1 (m) | kept ratio | paper DS / RC / IS |",
-                  "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
+                  "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
         for v in args.variants:
             val = res.get("val", {}).get(v, {})
-            rows = [res.get("eval", {}).get(v, {}).get(sp, {}).get(str(s)) for s in args.seeds]
-            rows = [r for r in rows if r]
+            by_seed = res.get("eval", {}).get(v, {}).get(sp, {})
+            seeds = [str(s) for s in args.seeds if str(s) in by_seed]
+            rows = [by_seed[s] for s in seeds]
             pd = PAPER.get(v)
             paper = f"{pd[0]} / {pd[1]} / {pd[2]}" if pd else "–"
             vl = f"{val['waypoint_l1']:.3f}" if "waypoint_l1" in val else "–"
             kr = f"{val['kept_ratio']:.2f}" if "kept_ratio" in val else "–"
             if not rows:
-                lines.append(f"| {LABEL[v]} | not run | | | | | | {vl} | {kr} | {paper} |")
+                lines.append(f"| {LABEL[v]} | not run | | | | | | | | | {vl} | {kr} | {paper} |")
                 continue
-            ds = [r["model"]["ds"] for r in rows]
+            done = "" if len(rows) == len(args.seeds) else f" (seeds {', '.join(seeds)} only)"
             lines.append(
-                f"| {LABEL[v]} | {_ms(ds)} | {_ms([r['model']['rc'] for r in rows])} | "
+                f"| {LABEL[v]}{done} | {_ms([r['model']['ds'] for r in rows])} | "
+                f"{_ms([r['model']['rc'] for r in rows])} | "
                 f"{_ms([r['model']['is'] for r in rows])} | "
-                f"{_ms([r.get('ratio') for r in rows])} | "
+                f"{_ms([_ratio(res, sp, s, r) for s, r in zip(seeds, rows)])} | "
                 f"{sum(r['model']['completed'] for r in rows)}/"
                 f"{sum(r['model']['routes'] for r in rows)} | "
-                f"{sum(r['model']['collisions'] for r in rows)} | {vl} | {kr} | {paper} |")
+                f"{sum(r['model']['collisions'] for r in rows)} | "
+                f"{_match(rows, 'turn_match')} | {_match(rows, 'exit_match')} | "
+                f"{sum(r['model'].get('end_fired', 0) for r in rows)} "
+                f"({sum(r['model'].get('end_fired_mid_manoeuvre', 0) for r in rows)}) | "
+                f"{vl} | {kr} | {paper} |")
         order = sorted((v for v in args.variants if res.get("eval", {}).get(v, {}).get(sp)),
                        key=lambda v: -statistics.mean(
                            r["model"]["ds"] for r in res["eval"][v][sp].values()))
         if order:
             lines.append(f"\nOrdering by DS here: {' > '.join(LABEL[v] for v in order)}; "
                          f"the paper's: {' > '.join(LABEL[v] for v in sorted(PAPER, key=lambda v: -PAPER[v][0]))}.")
+            scen = sorted({k for v in order for r in res["eval"][v][sp].values()
+                           for k in r["model"].get("by_scenario", {})})
+            if scen:
+                lines += ["\nDS by scenario (mean over seeds):\n",
+                          "| variant | " + " | ".join(scen) + " |",
+                          "|---|" + "---:|" * len(scen)]
+                for v in order:
+                    rs = list(res["eval"][v][sp].values())
+                    cells = []
+                    for k in scen:
+                        xs = [r["model"]["by_scenario"][k]["ds"] for r in rs
+                              if k in r["model"].get("by_scenario", {})]
+                        cells.append(f"{statistics.mean(xs):.1f}" if xs else "–")
+                    lines.append(f"| {LABEL[v]} | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 
 
@@ -115,15 +179,33 @@ def main(argv=None) -> int:
     p.add_argument("--work", default=os.path.join(ROOT, ".cache", "ablations"))
     p.add_argument("--recipe", default="mini-lm")
     p.add_argument("--steps", type=int, default=None)
+    p.add_argument("--train-args", default="",
+                   help="more `vldrive train` options, the same for every variant "
+                        "(e.g. \"--instruction-weight 0.5\")")
+    p.add_argument("--train-threads", type=int, default=0,
+                   help="torch threads of the training runs (0: the recipe's)")
+    p.add_argument("--jobs", type=int, default=2, help="closed-loop runs in parallel")
+    p.add_argument("--jobs-while-training", type=int, default=1,
+                   help="closed-loop runs in parallel beside a training run")
     p.add_argument("--variants", nargs="+", default=["full", "ccdp", "mefa", "ddia"],
                    choices=list(PAPER))
     p.add_argument("--splits", nargs="+", default=["tiny", "short"])
     p.add_argument("--seeds", type=int, nargs="+", default=[3, 4, 5])
     p.add_argument("--out", default=os.path.join(ROOT, "bench", "results", "ablations"))
+    p.add_argument("--report-only", action="store_true",
+                   help="rewrite the report from the work directory's results; run nothing")
     args = p.parse_args(argv)
     os.makedirs(args.work, exist_ok=True)
     state_path = os.path.join(args.work, "ablations.json")
     res = json.load(open(state_path)) if os.path.isfile(state_path) else {}
+
+    if args.report_only:
+        with open(args.out + ".md", "w") as f:
+            f.write(report(args, res))
+        print(f"wrote {args.out}.md")
+        return 0
+
+    res["argv"] = sys.argv[1:] if argv is None else list(argv)
 
     def save():
         with open(state_path, "w") as f:
@@ -134,25 +216,75 @@ def main(argv=None) -> int:
         with open(args.out + ".md", "w") as f:
             f.write(report(args, res))
 
-    for v in args.variants:
-        model = train_variant(args, v)
-        res.setdefault("val", {})[v] = val_of(args, v)
+    # Training runs one variant at a time in the background while the closed-loop runs of the
+    # variants already trained (and the expert's, once per split and seed) fill the other
+    # slots: --jobs-while-training of them beside a training run, --jobs once it is done.
+    to_train = [v for v in args.variants if model_of(args, v) is None]
+    training: tuple[str, subprocess.Popen] | None = None
+    running: dict[tuple, subprocess.Popen] = {}
+    failed: list[str] = []
+
+    def pending() -> list[tuple]:
+        todo = [("expert", sp, s) for sp in args.splits for s in args.seeds
+                if str(s) not in res.get("expert", {}).get(sp, {})]
+        todo += [(v, sp, s) for v in args.variants if model_of(args, v) and
+                 (not training or training[0] != v)
+                 for sp in args.splits for s in args.seeds
+                 if str(s) not in res.get("eval", {}).get(v, {}).get(sp, {})]
+        return [j for j in todo if j not in running and "/".join(map(str, j)) not in failed]
+
+    def finish(job, proc):
+        v, sp, s = job
+        out, err = proc.communicate()
+        if proc.returncode != 0:
+            failed.append("/".join(map(str, job)))
+            print(f"[ablations] {job} failed (rc {proc.returncode}):\n{err[-2000:]}", flush=True)
+            return
+        r = json.loads(out)[sp]
+        if v == "expert":
+            res.setdefault("expert", {}).setdefault(sp, {})[str(s)] = r["expert"]
+        else:
+            res.setdefault("eval", {}).setdefault(v, {}).setdefault(sp, {})[str(s)] = \
+                {"model": r["model"]}
+            print(f"[ablations] {v} {sp} seed {s}: DS {r['model']['ds']:.1f}", flush=True)
         save()
-        for sp in args.splits:
-            for s in args.seeds:
-                done = res.setdefault("eval", {}).setdefault(v, {}).setdefault(sp, {})
-                if str(s) in done:
-                    continue
-                # the expert ceiling once per split and seed (it does not depend on the model)
-                ex = res.setdefault("expert", {}).setdefault(sp, {}).get(str(s))
-                r = evaluate(checkpoint=model, split=sp, seed=s, floor=False,
-                             expert=ex is None, progress=False)[sp]
-                if ex is None:
-                    ex = res["expert"][sp][str(s)] = r["expert"]
-                done[str(s)] = {"model": r["model"],
-                                "ratio": r["model"]["ds"] / ex["ds"] if ex["ds"] > 0 else None}
-                print(f"[ablations] {v} {sp} seed {s}: DS {r['model']['ds']:.1f}", flush=True)
-                save()
+
+    env = dict(os.environ, OMP_WAIT_POLICY="PASSIVE")
+    for v in args.variants:
+        if model_of(args, v):
+            res.setdefault("val", {})[v] = val_of(args, v)
+    save()
+    while True:
+        if training and training[1].poll() is not None:
+            v, proc = training
+            if proc.returncode != 0:
+                raise SystemExit(f"[ablations] training {v} failed (rc {proc.returncode})")
+            print(f"[ablations] {v}: trained", flush=True)
+            res.setdefault("val", {})[v] = val_of(args, v)
+            save()
+            training = None
+        if training is None and to_train:
+            v = to_train.pop(0)
+            cmd = train_cmd(args, v)
+            print("[ablations]", " ".join(cmd), flush=True)
+            training = (v, subprocess.Popen(cmd, cwd=ROOT, env=env))
+        for job, proc in list(running.items()):
+            if proc.poll() is not None:
+                del running[job]
+                finish(job, proc)
+        slots = (args.jobs_while_training if training else args.jobs) - len(running)
+        for job in pending()[:max(slots, 0)]:
+            v, sp, s = job
+            model = None if v == "expert" else model_of(args, v)
+            running[job] = subprocess.Popen(eval_cmd(args, sp, s, model), cwd=ROOT, env=env,
+                                            stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                                            text=True)
+        if not training and not running and not pending():
+            break
+        time.sleep(2.0)
+    save()
+    if failed:
+        print(f"[ablations] failed: {', '.join(failed)} (run again to retry)", flush=True)
     print(f"wrote {args.out}.md / .json")
     return 0
 
