@@ -354,3 +354,86 @@ def test_torch_free_with_checkpoint_config(tmp_path):
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                        cwd=os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
     assert r.returncode == 0, r.stderr
+
+
+# --- DAgger: a model behind a real server drives, the expert labels and takes over ----------
+
+@pytest.fixture(scope="module")
+def policy_server(tmp_path_factory):
+    import torch
+
+    from apps.evaluate import InProcessServer
+    from vldrive.checkpoint import save_checkpoint
+    from vldrive.model import VLDrive
+    from vldrive.tokenizer import default_tokenizer
+    torch.manual_seed(0)
+    d = tmp_path_factory.mktemp("policy") / "vldrive-tiny"
+    save_checkpoint(VLDrive(VLDriveConfig.from_name(PRESET)).eval(), d, default_tokenizer())
+    with InProcessServer(str(d), "grpc") as srv:
+        yield srv
+
+
+def _steps_served(srv) -> float:
+    return srv.engine.metrics.registry.get_sample_value("vldrive_step_total_ms_count") or 0.0
+
+
+def test_policy_drives_and_the_expert_labels_and_takes_over(policy_server, spec, tmp_path):
+    """A random-weight model drives intersection-left: it is stepped on every frame (one
+    session), it drives exactly the frames whose pose is within the takeover bounds, the expert
+    drives (unperturbed) from every frame that leaves them until the car is back, and every
+    frame keeps the expert's plan as its label."""
+    name, seed, m = JUNCTION
+    pol = {"url": policy_server.url, "transport": "grpc", "takeover_m": 0.5,
+           "takeover_rad": 0.1}
+    before = _steps_served(policy_server)
+    s = collect_app.collect(tmp_path, name, routes=1, seed=seed, sensor_spec=spec, noise=NOISE,
+                            route_m=m, progress=False, policy=pol)
+    meas = _meas(tmp_path, _route(name, seed))
+    n = len(meas)
+    assert s["frames"] == n > 20
+    assert _steps_served(policy_server) - before == n          # the model saw every frame
+    drivers = [f["driver"] for f in meas]
+    assert s["policy_frames"] == drivers.count("policy") > 0
+    assert drivers.count("expert") > 0 and s["takeovers"] >= 1
+    for i, f in enumerate(meas):
+        out = abs(f["lane_offset"]) > 0.5 or abs(f["lane_heading"]) > 0.1
+        if f["driver"] == "policy":
+            assert not out, i                                  # in bounds: the model drives
+            assert not f["perturbed"], i                       # never DART-perturbed
+        elif i > 0 and meas[i - 1]["driver"] == "policy":
+            assert out, i                                      # a takeover has a cause
+        if f["driver"] == "expert" and not f["perturbed"]:
+            assert (f["steer"], f["throttle"]) == (f["expert_steer"], f["expert_throttle"]), i
+        assert len(f["waypoints"]) == 5                        # the expert's plan, always
+    # the model's own answers, not the expert's, on the frames it drove
+    own = [f for f in meas if f["driver"] == "policy"]
+    assert sum(f["steer"] != f["expert_steer"] for f in own) >= len(own) // 2
+    with open(os.path.join(tmp_path, _route(name, seed), collect_app.ENTRIES_FILE)) as fh:
+        rec = json.load(fh)
+    assert rec["settings"]["policy"] == {"transport": "grpc", "takeover_m": 0.5,
+                                         "takeover_rad": 0.1}
+    assert rec["policy_frames"] == s["policy_frames"] and rec["takeovers"] == s["takeovers"]
+    # an expert-only route of the same seed drives differently: the data is the model's states
+    ref = collect_app.collect(tmp_path / "ref", name, routes=1, seed=seed, sensor_spec=spec,
+                              noise=NOISE, route_m=m, progress=False)
+    ref_meas = _meas(tmp_path / "ref", _route(name, seed))
+    assert "driver" not in ref_meas[0] and ref["policy_frames"] == 0
+    assert [f["gps_x"] for f in ref_meas] != [f["gps_x"] for f in meas]
+
+
+def test_policy_arguments_are_checked(spec, tmp_path, cli_main, capsys):
+    for pol, msg in (({}, "policy: needs the server's url"),
+                     ({"url": "127.0.0.1:1", "transport": "udp"}, "policy: transport"),
+                     ({"url": "127.0.0.1:1", "takeover_m": 0.0}, "policy: takeover_m"),
+                     ({"url": "127.0.0.1:1", "takeover_rad": float("nan")},
+                      "policy: takeover_rad")):
+        with pytest.raises(ValueError, match=msg):
+            collect_app.collect(tmp_path, "highway-follow", sensor_spec=spec, progress=False,
+                                policy=pol)
+    assert not os.listdir(tmp_path)                  # refused before anything is written
+    for argv, flag in ((["--takeover-m", "0"], "--takeover-m"),
+                       (["--takeover-rad", "-1"], "--takeover-rad"),
+                       (["--policy-checkpoint", str(tmp_path / "none")], "--policy-checkpoint")):
+        assert cli_main(["collect", "--out", str(tmp_path / "o"), "--scenarios",
+                         "highway-follow", *argv]) == 2, argv
+        assert flag in capsys.readouterr().err, argv

@@ -65,6 +65,18 @@ expert's brake is always kept. None in the first 10 ticks or the last 20 m of th
 perturbed control is applied and recorded as steer / throttle / brake, while ``waypoints``
 always hold the expert's plan from the current (possibly off-course) state: recovery labels.
 
+DAgger (``--policy-checkpoint DIR`` or ``--policy-url URL``): a model drives instead of the
+expert — behind a server, one session per route, stepped on every tick with the navigator's
+texts as `vldrive eval` drives it — while every frame is still labelled with the expert's
+plan from the state the model put the car in. So the data holds the states the model itself
+reaches (a roundabout's ring entered too wide, a turn begun late) with the expert's way back
+from each: the cure for the covariate shift that expert-only data leaves. While the car is
+more than ``--takeover-m`` (1.5 m) off its route or ``--takeover-rad`` (0.35) off its heading
+the expert drives (after at least 5 ticks, until the car is within a fifth of both again),
+so a route the model would lose goes on and its failure point is labelled, not cut off. Each
+frame records ``driver`` ("policy" / "expert"); the model's ticks are never DART-perturbed.
+A policy run is reproducible where the model's answers are (same checkpoint, dtype, threads).
+
 Reproducible: the same command writes byte-identical files (JPEG, npy, JSON), and a route's
 files do not depend on the other routes of the run or on ``--workers``: highway-env's
 intersection env changes IDMVehicle's class constants for every later env in the process, so
@@ -97,6 +109,10 @@ COMMAND_AHEAD_M = 20.0          # x_command / y_command: the route point this fa
 MIN_SEGMENT_FRAMES = 5          # shorter navigation segments are bad cases
 NOISE_WARMUP_TICKS = 10         # no perturbation before this tick …
 NOISE_END_M = 20.0              # … nor within this many metres of the route's end
+# DAgger (--policy-*): the expert takes the car while it is this far off its route …
+TAKEOVER_M = 1.5
+TAKEOVER_RAD = 0.35             # … or this far off the route's heading, for at least
+TAKEOVER_MIN_TICKS = 5          # this many ticks and until it is back within a fifth of both
 NOISE_TICKS = (5, 15)           # a perturbation lasts this many ticks (inclusive)
 NOISE_STEER = (0.15, 0.40)      # |steering offset|: up to ~2 m off the lane at P = 1.5
 NOISE_THROTTLE = (0.5, 1.5)     # throttle scale
@@ -197,12 +213,57 @@ def _lane_pose(route, position, heading: float, s: float, np) -> tuple[float, fl
     return float(lateral), float(dh)
 
 
+class _PolicyDriver:
+    """A model behind a server (SDK client, torch-free) driving a collection route, and the
+    expert's takeover: it takes the car while the car is more than ``takeover_m`` off the
+    route (or ``takeover_rad`` off its heading) and hands it back once the car is within a
+    fifth of both again, after at least ``TAKEOVER_MIN_TICKS``."""
+
+    def __init__(self, policy: dict, instruction: str):
+        from sim.client import Client
+        self.takeover_m = float(policy.get("takeover_m", TAKEOVER_M))
+        self.takeover_rad = float(policy.get("takeover_rad", TAKEOVER_RAD))
+        self.client = Client(policy["url"], transport=policy.get("transport", "grpc"))
+        self.sid = self.client.create_session(instruction).session_id
+        self.expert_in_control = False
+        self._held = 0
+
+    def step(self, f: int, frame, instruction, notice) -> tuple[float, float, bool]:
+        r = self.client.step(self.sid, f, frame, instruction=instruction, notice=notice)
+        return float(r.steer), float(r.throttle), bool(r.brake)
+
+    def update_takeover(self, lane_off: float, lane_dh: float) -> bool:
+        """Update who drives this tick from the car's pose; → True when the expert takes
+        over on this tick."""
+        off, dh = abs(float(lane_off)), abs(float(lane_dh))
+        if self.expert_in_control:
+            self._held += 1
+            if (self._held >= TAKEOVER_MIN_TICKS and off <= self.takeover_m / 5
+                    and dh <= self.takeover_rad / 5):
+                self.expert_in_control = False
+            return False
+        if off > self.takeover_m or dh > self.takeover_rad:
+            self.expert_in_control, self._held = True, 0
+            return True
+        return False
+
+    def close(self) -> None:
+        try:
+            self.client.close_session(self.sid)
+        except Exception:   # the route's data is written either way
+            pass
+        self.client.close()
+
+
 def collect_route(root: str, scenario: str, seed: int, sensor_spec: dict | None = None,
                   noise: float = 0.0, notices: bool = True, route_m: float | None = None,
-                  max_steps: int | None = None, quality: int = 90) -> dict:
+                  max_steps: int | None = None, quality: int = 90,
+                  policy: dict | None = None) -> dict:
     """Drive one route with the expert and write it under ``root/<scenario>/seed<NNNNN>``
-    (replacing an earlier copy). → a summary dict of the route (no wall-clock fields but
-    ``wall_s``)."""
+    (replacing an earlier copy). ``policy`` ({"url", "transport", "takeover_m",
+    "takeover_rad"}): a model behind that server drives instead, the expert taking over while
+    the car is off its route (DAgger; see the module docstring). → a summary dict of the route
+    (no wall-clock fields but ``wall_s``)."""
     import numpy as np
     from PIL import Image
 
@@ -228,6 +289,8 @@ def collect_route(root: str, scenario: str, seed: int, sensor_spec: dict | None 
     meas: list[dict] = []
     notice_list: list[dict] = []
     n_perturbed = 0
+    driver = _PolicyDriver(policy, sim.instruction) if policy else None
+    n_policy, takeovers = 0, 0
     try:
         while not sim.done:
             if max_steps is not None and sim.step_index >= max_steps:
@@ -235,7 +298,7 @@ def collect_route(root: str, scenario: str, seed: int, sensor_spec: dict | None 
                 break
             f = sim.step_index
             fr = sim.frame()
-            notice = sim.pending_text()[1]
+            instruction, notice = sim.pending_text()
             iid = sim.instruction_id
             ego = sim.ego
             x, y, heading = float(ego.position[0]), float(ego.position[1]), float(ego.heading)
@@ -260,6 +323,17 @@ def collect_route(root: str, scenario: str, seed: int, sensor_spec: dict | None 
                     tscale = float(rng.uniform(*NOISE_THROTTLE))
             perturbed = left > 0
             steer, throttle, brake = float(es), float(et), bool(eb)
+            by_policy = False
+            if driver is not None:
+                # the model is stepped on every tick (its session sees the whole route, as
+                # served); it drives unless the expert has taken over
+                ps, pt, pb = driver.step(f, fr, instruction, notice)
+                if driver.update_takeover(lane_off, lane_dh):
+                    takeovers += 1
+                if not driver.expert_in_control:
+                    by_policy, perturbed, left = True, False, 0
+                    steer, throttle, brake = ps, pt, pb
+                    n_policy += 1
             if perturbed:
                 left -= 1
                 n_perturbed += 1
@@ -279,6 +353,7 @@ def collect_route(root: str, scenario: str, seed: int, sensor_spec: dict | None 
                               for a, b in wp],             # + 0.0: no "-0.0" in the JSON
                 "expert_steer": _r(es), "expert_throttle": _r(et),
                 "expert_brake": 1.0 if eb else 0.0, "perturbed": bool(perturbed),
+                **({"driver": "policy" if by_policy else "expert"} if driver else {}),
                 "s": _r(s, 4), "instruction_id": iid,
                 "lane_offset": _r(lane_off, 4) + 0.0, "lane_heading": _r(lane_dh, 5) + 0.0,
             })
@@ -290,6 +365,9 @@ def collect_route(root: str, scenario: str, seed: int, sensor_spec: dict | None 
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
+    finally:
+        if driver is not None:
+            driver.close()
 
     n = len(meas)
     res = sim.result()
@@ -315,7 +393,10 @@ def collect_route(root: str, scenario: str, seed: int, sensor_spec: dict | None 
     record = {"route_path": rel, "scenario": scenario, "seed": int(seed), "n_frames": n,
               "navigation": entries, "notices": notice_list, "result": result,
               "perturbed_frames": n_perturbed,
+              **({"policy_frames": n_policy, "takeovers": takeovers} if driver else {}),
               "settings": {"noise": float(noise), "notices": bool(notices), "route_m": route_m,
+                           **({"policy": {k: v for k, v in policy.items() if k != "url"}}
+                              if driver else {}),
                            "lane_relative": True,
                            "max_steps": max_steps, "quality": int(quality),
                            "cameras": _camera_sizes(sensor_spec)}}
@@ -338,7 +419,8 @@ def collect_route(root: str, scenario: str, seed: int, sensor_spec: dict | None 
         shutil.rmtree(old, ignore_errors=True)
     return {"route": rel, "scenario": scenario, "seed": int(seed), "frames": n,
             "entries": len(entries), "bad_entries": sum(e["bad_case"] for e in entries),
-            "notices": len(notice_list), "perturbed_frames": n_perturbed, **result,
+            "notices": len(notice_list), "perturbed_frames": n_perturbed,
+            "policy_frames": n_policy, "takeovers": takeovers, **result,
             "bytes": _dir_bytes(final) if n > 0 else 0,
             "wall_s": round(time.perf_counter() - t0, 3)}
 
@@ -438,12 +520,14 @@ def _check(cond: bool, msg: str) -> None:
 def collect(out: str, scenarios, routes: int = 1, seed: int = 0, sensor_spec: dict | None = None,
             noise: float = 0.0, notices: bool = True, workers: int = 1,
             route_m: float | None = None, max_steps: int | None = None, quality: int = 90,
-            progress: bool = True) -> dict:
+            progress: bool = True, policy: dict | None = None) -> dict:
     """Collect ``routes`` routes (seeds ``seed`` … ``seed + routes − 1``) of every scenario in
     ``scenarios`` (names / groups, list or comma-separated) into ``out`` and regenerate its
     index and instruction lists. ``sensor_spec``: camera sizes (``vldrive.config.sensor_spec``;
     None: vldrive-mini's). → summary dict: routes, frames, entries, bad_entries, bad_routes,
-    perturbed_frames, notices, bytes, wall_s, frames_per_s, ms_per_frame, per-route list."""
+    perturbed_frames, notices, bytes, wall_s, frames_per_s, ms_per_frame, per-route list.
+    ``policy``: DAgger, a model behind a running server drives ({"url", "transport",
+    "takeover_m", "takeover_rad"}; module docstring)."""
     from sim.scenarios import expand
 
     try:
@@ -458,6 +542,15 @@ def collect(out: str, scenarios, routes: int = 1, seed: int = 0, sensor_spec: di
     _check(route_m is None or float(route_m) > 0, f"route_m: must be > 0, got {route_m}")
     _check(max_steps is None or int(max_steps) >= 1, f"max_steps: must be >= 1, got {max_steps}")
     _check(1 <= int(quality) <= 100, f"quality: must be in [1, 100], got {quality}")
+    if policy is not None:
+        policy = dict(policy)
+        _check(bool(policy.get("url")), "policy: needs the server's url")
+        _check(policy.get("transport", "grpc") in ("grpc", "rest"),
+               f"policy: transport must be grpc or rest, got {policy.get('transport')!r}")
+        for k, lo in (("takeover_m", TAKEOVER_M), ("takeover_rad", TAKEOVER_RAD)):
+            v = policy.setdefault(k, lo)
+            _check(isinstance(v, (int, float)) and math.isfinite(v) and v > 0,
+                   f"policy: {k} must be > 0, got {v}")
     if sensor_spec is None:
         sensor_spec = resolve_sensor_spec(DEFAULT_PRESET)
     out = os.fspath(out)
@@ -465,7 +558,8 @@ def collect(out: str, scenarios, routes: int = 1, seed: int = 0, sensor_spec: di
     tasks = [dict(root=out, scenario=n, seed=int(seed) + k, sensor_spec=sensor_spec,
                   noise=float(noise), notices=bool(notices),
                   route_m=None if route_m is None else float(route_m),
-                  max_steps=None if max_steps is None else int(max_steps), quality=int(quality))
+                  max_steps=None if max_steps is None else int(max_steps), quality=int(quality),
+                  policy=None if policy is None else dict(policy))
              for n in names for k in range(int(routes))]
     t0 = time.perf_counter()
     results: list[dict] = []
@@ -507,6 +601,8 @@ def collect(out: str, scenarios, routes: int = 1, seed: int = 0, sensor_spec: di
         "bad_entries": sum(r["bad_entries"] for r in results),
         "bad_routes": sum(1 for r in results if r["bad_entries"]),
         "perturbed_frames": sum(r["perturbed_frames"] for r in results),
+        "policy_frames": sum(r["policy_frames"] for r in results),
+        "takeovers": sum(r["takeovers"] for r in results),
         "notices": sum(r["notices"] for r in results),
         "bytes": sum(r["bytes"] for r in results) + sum(list_bytes.values()),
         "wall_s": round(wall, 3), "frames_per_s": round(frames / max(wall, 1e-9), 2),
@@ -518,6 +614,8 @@ def collect(out: str, scenarios, routes: int = 1, seed: int = 0, sensor_spec: di
         print(f"[collect] {summary['routes']} routes, {frames} frames, "
               f"{summary['bad_entries']}/{summary['entries']} bad entries "
               f"({summary['bad_routes']} routes), {summary['perturbed_frames']} perturbed frames, "
+              + (f"{summary['policy_frames']} driven by the policy "
+                 f"({summary['takeovers']} takeovers), " if policy else "") +
               f"{wall:.1f} s ({summary['ms_per_frame']:.1f} ms/frame), "
               f"{summary['bytes'] / 1e6:.1f} MB written "
               f"({summary['bytes_per_frame'] / 1e3:.1f} kB/frame) -> {out}",
@@ -549,6 +647,18 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--max-steps", type=int, default=None, help="end a route after N ticks")
     p.add_argument("--quality", type=int, default=90, help="JPEG quality (default 90)")
     p.add_argument("--quiet", action="store_true", help="no progress bar or summary")
+    pol = p.add_mutually_exclusive_group()
+    pol.add_argument("--policy-checkpoint", default=None,
+                     help="DAgger: this checkpoint drives (served in this process), the expert "
+                          "labels and takes over off the route")
+    pol.add_argument("--policy-url", default=None,
+                     help="DAgger: the model behind this running server drives "
+                          "(grpc host:port, or http://host:port for REST)")
+    p.add_argument("--takeover-m", type=float, default=TAKEOVER_M,
+                   help=f"DAgger: the expert drives while the car is this far off its route "
+                        f"(default {TAKEOVER_M:g} m)")
+    p.add_argument("--takeover-rad", type=float, default=TAKEOVER_RAD,
+                   help=f"DAgger: … or this far off its heading (default {TAKEOVER_RAD:g})")
 
 
 def run(args) -> int:
@@ -567,8 +677,37 @@ def run(args) -> int:
     _check(args.max_steps is None or args.max_steps >= 1,
            f"--max-steps: must be >= 1, got {args.max_steps}")
     _check(1 <= args.quality <= 100, f"--quality: must be in [1, 100], got {args.quality}")
-    spec = resolve_sensor_spec(args.preset, args.checkpoint)
-    collect(args.out, names, routes=args.routes, seed=args.seed, sensor_spec=spec,
-            noise=args.noise, notices=args.notices, workers=args.workers, route_m=args.route_m,
-            max_steps=args.max_steps, quality=args.quality, progress=not args.quiet)
+    for k in ("takeover_m", "takeover_rad"):
+        v = getattr(args, k)
+        _check(math.isfinite(v) and v > 0, f"--{k.replace('_', '-')}: must be > 0, got {v}")
+    server = None
+    policy = None
+    try:
+        if args.policy_checkpoint or args.policy_url:
+            from sim.client import Client
+            url = args.policy_url
+            if args.policy_checkpoint:
+                cfg = os.path.join(args.policy_checkpoint, "config.json")
+                if not os.path.isfile(cfg):
+                    raise FileNotFoundError(f"--policy-checkpoint: {cfg} not found")
+                from apps.evaluate import InProcessServer
+                server = InProcessServer(args.policy_checkpoint, "grpc").start()
+                url = server.url
+            transport = "rest" if url.startswith(("http://", "https://")) else "grpc"
+            with Client(url, transport=transport) as c:
+                served_spec = c.model_info().sensor_spec
+            policy = {"url": url, "transport": transport, "takeover_m": args.takeover_m,
+                      "takeover_rad": args.takeover_rad,
+                      "checkpoint": os.path.basename(os.path.normpath(args.policy_checkpoint))
+                      if args.policy_checkpoint else None}
+        # the model's own camera sizes unless --preset / --checkpoint says otherwise
+        spec = resolve_sensor_spec(args.preset, args.checkpoint) \
+            if policy is None or args.preset or args.checkpoint else served_spec
+        collect(args.out, names, routes=args.routes, seed=args.seed, sensor_spec=spec,
+                noise=args.noise, notices=args.notices, workers=args.workers,
+                route_m=args.route_m, max_steps=args.max_steps, quality=args.quality,
+                progress=not args.quiet, policy=policy)
+    finally:
+        if server is not None:
+            server.stop()
     return 0

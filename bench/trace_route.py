@@ -1,0 +1,145 @@
+"""Where a model's closed loop leaves the expert's plan: drive junction routes with a checkpoint
+(in-process server, as `vldrive eval`) and, at every tick, also ask the simulator's expert for
+its plan from the state the model put the car in → bench/results/<out>.{md,json}.
+
+    .venv/bin/python bench/trace_route.py --checkpoint DIR --scenario roundabout-exit-2 \\
+        [--scenario roundabout-exit-3] [--seeds 103000 103001] [--out trace_roundabout]
+
+Per route, the ticks around the first where the model's plan and the expert's part (waypoint
+4, 2.5 s ahead, more than --split-m apart): the car's speed, the speed each plan asks of the
+controller (2 · ‖wp0 − wp1‖, LMDrive's), and how far apart the plans are at waypoints 2 and 4
+(signed lateral: + the model's plan lies to the right of the expert's). It separates "the
+model planned the wrong branch at the right speed" from "it planned the right branch too fast
+and the car ran wide" — two faults with different cures (data vs. speed / controller).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+
+import numpy as np
+
+ROOT = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..")
+sys.path.insert(0, ROOT)
+
+from apps.evaluate import InProcessServer, junction_outcome  # noqa: E402
+
+
+def _plan_speed(wp) -> float:
+    wp = np.asarray(wp, dtype=np.float64)                      # (5, 2) model frame, 0.5 s apart
+    return float(2.0 * np.linalg.norm(wp[0] - wp[1]))
+
+
+def trace(client, scenario: str, seed: int, sensor_spec) -> dict:
+    from sim.drive import VehicleSim
+    sim = VehicleSim(scenario, seed, sensor_spec)
+    sid = client.create_session(sim.instruction).session_id
+    ticks = []
+    try:
+        while not sim.done:
+            fr = sim.frame()
+            instr, notice = sim.pending_text()
+            r = client.step(sid, sim.step_index, fr, instruction=instr, notice=notice)
+            ex = sim.expert.act(sim.ego, [v for v in sim.env.road.vehicles if v is not sim.ego]
+                                + list(sim.env.road.objects))
+            mw = np.asarray(r.waypoints, dtype=np.float64)     # (5, 2) x right, y forward
+            ew = np.asarray(ex.waypoints, dtype=np.float64)
+            ticks.append({"step": sim.step_index, "s": round(float(sim.scorer.progress), 2),
+                          "speed": round(float(sim.ego.speed), 2),
+                          "model_v": round(_plan_speed(mw), 2),
+                          "expert_v": round(_plan_speed(ew), 2),
+                          "expert_target_v": round(float(ex.target_speed), 2),
+                          "dlat2": round(float(mw[1, 0] - ew[1, 0]), 2),
+                          "dlat4": round(float(mw[3, 0] - ew[3, 0]), 2),
+                          "d4": round(float(np.linalg.norm(mw[3] - ew[3])), 2),
+                          "steer": round(float(r.steer), 3), "end_fired": bool(r.end_fired)})
+            sim.apply(r.steer, r.throttle, r.brake, waypoints=r.waypoints)
+    finally:
+        client.close_session(sid)
+    res = sim.result()
+    return {"scenario": scenario, "seed": seed, "ds": res.ds, "reason": res.reason,
+            "junction": junction_outcome(sim), "instruction": sim.instruction, "ticks": ticks}
+
+
+def split_at(t: dict, split_m: float) -> int | None:
+    for i, k in enumerate(t["ticks"]):
+        if k["d4"] > split_m:
+            return i
+    return None
+
+
+def report(routes: list[dict], args) -> str:
+    lines = ["# Where the closed loop leaves the expert's plan\n",
+             f"Produced by `python bench/trace_route.py {' '.join(sys.argv[1:])}`: checkpoint "
+             f"`{args.checkpoint}`. Per tick the model's answer and the expert's plan from the "
+             f"same state; `v` columns are the speed each plan asks for (m/s), `Δlat` the "
+             f"model's waypoint minus the expert's, sideways (m, + right).\n",
+             "| route | outcome | DS | first tick plans part (d4 > "
+             f"{args.split_m} m) | route s (m) | speed | model v | expert v | Δlat wp2 | "
+             "Δlat wp4 | mean speed − expert v over the 3 s before |",
+             "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
+    for t in routes:
+        j = t["junction"] or {}
+        out = f"{j.get('kind', '')} {j.get('taken', '')} / {j.get('instructed', '')}"
+        i = split_at(t, args.split_m)
+        if i is None:
+            lines.append(f"| {t['scenario']} {t['seed']} | {out} | {t['ds']:.1f} | never | | | "
+                         "| | | | |")
+            continue
+        k = t["ticks"][i]
+        before = t["ticks"][max(0, i - 30):i] or [k]
+        gap = np.mean([b["speed"] - b["expert_v"] for b in before])
+        lines.append(f"| {t['scenario']} {t['seed']} | {out} | {t['ds']:.1f} | {k['step']} | "
+                     f"{k['s']:.1f} | {k['speed']:.2f} | {k['model_v']:.2f} | "
+                     f"{k['expert_v']:.2f} | {k['dlat2']:+.2f} | {k['dlat4']:+.2f} | "
+                     f"{gap:+.2f} |")
+    for t in routes:
+        i = split_at(t, args.split_m)
+        if i is None:
+            continue
+        lines += [f"\n## {t['scenario']} seed {t['seed']}: the 4 s before and 2 s after\n",
+                  "| step | s (m) | speed | model v | expert v | Δlat wp2 | Δlat wp4 | steer |",
+                  "|---:|---:|---:|---:|---:|---:|---:|---:|"]
+        for k in t["ticks"][max(0, i - 40):i + 21:5]:
+            lines.append(f"| {k['step']} | {k['s']:.1f} | {k['speed']:.2f} | {k['model_v']:.2f} "
+                         f"| {k['expert_v']:.2f} | {k['dlat2']:+.2f} | {k['dlat4']:+.2f} | "
+                         f"{k['steer']:+.3f} |")
+    return "\n".join(lines) + "\n"
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--checkpoint", required=True)
+    p.add_argument("--scenario", action="append", required=True)
+    p.add_argument("--seeds", type=int, nargs="+", default=[103000, 103001, 103002],
+                   help="route seeds (the eval suite's seed S uses 100000 + 1000·S + k)")
+    p.add_argument("--split-m", type=float, default=2.0)
+    p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--out", default="trace_route")
+    args = p.parse_args(argv)
+    from sim.client import Client
+    routes = []
+    with InProcessServer(args.checkpoint, "grpc", threads=args.threads) as srv:
+        client = Client(srv.url, transport="grpc")
+        spec = client.model_info().sensor_spec
+        for sc in args.scenario:
+            for s in args.seeds:
+                t = trace(client, sc, s, spec)
+                j = t["junction"] or {}
+                print(f"[trace] {sc} {s}: DS {t['ds']:.1f} {t['reason']} "
+                      f"{j.get('taken')} / {j.get('instructed')}", flush=True)
+                routes.append(t)
+    out = os.path.join(ROOT, "bench", "results", args.out)
+    with open(out + ".json", "w") as f:
+        json.dump(routes, f)
+    with open(out + ".md", "w") as f:
+        f.write(report(routes, args))
+    print(f"wrote {out}.md / .json")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
