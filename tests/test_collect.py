@@ -437,3 +437,52 @@ def test_policy_arguments_are_checked(spec, tmp_path, cli_main, capsys):
         assert cli_main(["collect", "--out", str(tmp_path / "o"), "--scenarios",
                          "highway-follow", *argv]) == 2, argv
         assert flag in capsys.readouterr().err, argv
+
+
+# --- merging datasets by hard links (apps.data.merge) ----------------------------------------
+
+def test_merge_links_routes_and_their_built_caches(dataset, cfg, spec, tmp_path):
+    """The merged dataset lists every route of both sources; a frame store built on it reuses
+    the source's built routes (the very same files: not decoded again) and builds only the
+    route no source had built; the sources are left as they were."""
+    from apps.data.frames import build_frame_store
+    from apps.data.merge import merge_datasets
+    a, _ = dataset
+    b = tmp_path / "b"
+    collect_app.collect(b, "roundabout-exit-1", routes=1, seed=2, sensor_spec=spec,
+                        route_m=25.0, progress=False)
+    sa = build_frame_store(str(a), cfg, progress=False)
+    a_index = open(os.path.join(a, "dataset_index.txt")).read()
+    a_store = open(os.path.join(sa.path, "store.json")).read()
+    dest = tmp_path / "merged"
+    r = merge_datasets(str(dest), [str(a), str(b)])
+    routes = [_route(*HIGHWAY[:2]), _route(*JUNCTION[:2]), _route("roundabout-exit-1", 2)]
+    assert r["routes"] == 3
+    assert sorted(read_index(os.path.join(dest, "dataset_index.txt"))) == sorted(routes)
+    sd = build_frame_store(str(dest), cfg, progress=False)
+    for rp in routes[:2]:                                         # built in a: linked, kept
+        key = rp.replace(os.sep, "__")
+        for fn in ("front.npy", "points.npy"):
+            assert os.stat(os.path.join(sd.path, key, fn)).st_ino == \
+                os.stat(os.path.join(sa.path, key, fn)).st_ino, (rp, fn)
+    built = os.path.join(sd.path, routes[2].replace(os.sep, "__"), "front.npy")
+    assert os.path.isfile(built)
+    assert not os.path.exists(os.path.join(sa.path, routes[2].replace(os.sep, "__")))
+    assert open(os.path.join(a, "dataset_index.txt")).read() == a_index
+    assert open(os.path.join(sa.path, "store.json")).read() == a_store   # copied, not linked
+    # the merged store reads the same frames as the source's
+    ia, im = sa.route_no[routes[0]], sd.route_no[routes[0]]
+    xa, xm = sa.batch([(ia, 3)]), sd.batch([(im, 3)])
+    for k in ("front", "sides", "waypoints", "instruction_id"):
+        np.testing.assert_array_equal(xa[k], xm[k])
+    # merging again is a no-op; a route that differs between sources is refused by name
+    assert merge_datasets(str(dest), [str(a), str(b)])["routes"] == 3
+    c = tmp_path / "c"
+    collect_app.collect(c, "roundabout-exit-1", routes=1, seed=2, sensor_spec=spec,
+                        route_m=20.0, progress=False)
+    with pytest.raises(ValueError, match=r"route roundabout-exit-1/seed00002 differs"):
+        merge_datasets(str(tmp_path / "m2"), [str(b), str(c)])
+    with pytest.raises(ValueError, match="is the destination"):
+        merge_datasets(str(b), [str(b)])
+    with pytest.raises(ValueError, match="holds no collected route"):
+        merge_datasets(str(tmp_path / "m3"), [str(tmp_path / "empty")])

@@ -12,6 +12,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import shutil
 
 import numpy as np
 import torch
@@ -70,11 +71,17 @@ def build_feature_cache(store: FrameStore, encoder: torch.nn.Module, lut: np.nda
                 feats[s:s + len(items)] = y.float().numpy().astype(np.float16)
                 if bar is not None:
                     bar.update(len(items))
+            # written beside, then swapped in: a route directory shared by hard links with
+            # another dataset (apps.data.merge) is replaced, never written through
             d = os.path.join(out, _route_key(r.name))
-            os.makedirs(d, exist_ok=True)
-            np.save(os.path.join(d, "features.npy"), feats)
-            with open(os.path.join(d, "meta.json"), "w") as f:
+            tmp = d + ".tmp"
+            os.makedirs(tmp, exist_ok=True)
+            np.save(os.path.join(tmp, "features.npy"), feats)
+            with open(os.path.join(tmp, "meta.json"), "w") as f:
                 json.dump({"key": key, "route": r.name, "n_frames": r.n}, f)
+            if os.path.isdir(d):
+                shutil.rmtree(d)
+            os.replace(tmp, d)
     finally:
         if bar is not None:
             bar.close()
