@@ -6,7 +6,7 @@ its plan from the state the model put the car in → bench/results/<out>.{md,jso
         [--scenario roundabout-exit-3] [--seeds 103000 103001] [--out trace_roundabout]
 
 Per route, the ticks around the first where the model's plan and the expert's part (waypoint
-4, 2.5 s ahead, more than --split-m apart): the car's speed, the speed each plan asks of the
+4, 2 s ahead, more than --split-m apart sideways: a branch taken, not a yield the model skips): the car's speed, the speed each plan asks of the
 controller (2 · ‖wp0 − wp1‖, LMDrive's), and how far apart the plans are at waypoints 2 and 4
 (signed lateral: + the model's plan lies to the right of the expert's). It separates "the
 model planned the wrong branch at the right speed" from "it planned the right branch too fast
@@ -65,18 +65,18 @@ def trace(client, scenario: str, seed: int, sensor_spec) -> dict:
 
 def split_at(t: dict, split_m: float) -> int | None:
     for i, k in enumerate(t["ticks"]):
-        if k["d4"] > split_m:
+        if abs(k["dlat4"]) > split_m:
             return i
     return None
 
 
 def report(routes: list[dict], args) -> str:
     lines = ["# Where the closed loop leaves the expert's plan\n",
-             f"Produced by `python bench/trace_route.py {' '.join(sys.argv[1:])}`: checkpoint "
+             f"Produced by `python bench/trace_route.py {' '.join(a for a in sys.argv[1:] if a != '--report-only')}`: checkpoint "
              f"`{args.checkpoint}`. Per tick the model's answer and the expert's plan from the "
              f"same state; `v` columns are the speed each plan asks for (m/s), `Δlat` the "
              f"model's waypoint minus the expert's, sideways (m, + right).\n",
-             "| route | outcome | DS | first tick plans part (d4 > "
+             "| route | outcome | DS | first tick plans part sideways (|Δlat wp4| > "
              f"{args.split_m} m) | route s (m) | speed | model v | expert v | Δlat wp2 | "
              "Δlat wp4 | mean speed − expert v over the 3 s before |",
              "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
@@ -119,7 +119,16 @@ def main(argv=None) -> int:
     p.add_argument("--split-m", type=float, default=2.0)
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--out", default="trace_route")
+    p.add_argument("--report-only", action="store_true",
+                   help="rewrite the report from --out's JSON; drive nothing")
     args = p.parse_args(argv)
+    out = os.path.join(ROOT, "bench", "results", args.out)
+    if args.report_only:
+        with open(out + ".json") as f:
+            routes = json.load(f)
+        with open(out + ".md", "w") as f:
+            f.write(report(routes, args))
+        return 0
     from sim.client import Client
     routes = []
     with InProcessServer(args.checkpoint, "grpc", threads=args.threads) as srv:
@@ -132,7 +141,6 @@ def main(argv=None) -> int:
                 print(f"[trace] {sc} {s}: DS {t['ds']:.1f} {t['reason']} "
                       f"{j.get('taken')} / {j.get('instructed')}", flush=True)
                 routes.append(t)
-    out = os.path.join(ROOT, "bench", "results", args.out)
     with open(out + ".json", "w") as f:
         json.dump(routes, f)
     with open(out + ".md", "w") as f:
