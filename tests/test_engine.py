@@ -116,16 +116,22 @@ def _drive(eng, n_sessions: int, n_frames: int, concurrent: bool, close: bool = 
     return out
 
 
+def _assert_same_answers(ref: dict, got: dict) -> None:
+    """Every session's answers (waypoints, steer, throttle, end probability) in ``got`` equal
+    ``ref``'s, frame by frame (both from ``_drive``)."""
+    for i in ref:
+        for (wa, sa, ta, pa, _), (wb, sb, tb, pb, _) in zip(ref[i], got[i]):
+            np.testing.assert_allclose(np.asarray(wb), np.asarray(wa), atol=1e-4, rtol=0)
+            assert abs(sa - sb) < 1e-4 and abs(ta - tb) < 1e-4 and abs(pa - pb) < 1e-4
+
+
 def test_two_workers_answer_as_one_worker_alone():
     alone = make_engine(workers=1, max_batch=1)
     multi = make_engine(workers=2, threads=1, max_batch=4, max_wait_ms=20.0)
     try:
         ref = _drive(alone, 5, 6, concurrent=False)
         got = _drive(multi, 5, 6, concurrent=True)
-        for i in ref:
-            for (wa, sa, ta, pa, _), (wb, sb, tb, pb, _) in zip(ref[i], got[i]):
-                np.testing.assert_allclose(np.asarray(wb), np.asarray(wa), atol=1e-4, rtol=0)
-                assert abs(sa - sb) < 1e-4 and abs(ta - tb) < 1e-4 and abs(pa - pb) < 1e-4
+        _assert_same_answers(ref, got)
         # both workers really ran batches, and some batches held several sessions
         assert all(n > 0 for n in multi.worker_batches), multi.worker_batches
         assert max(b for i in got for *_, b in got[i]) > 1
@@ -297,10 +303,7 @@ def test_a_causal_model_serves_through_the_engine_batched_as_alone():
             ablate(e.model.cfg, "ddia")
         ref = _drive(alone, 3, 5, concurrent=False)
         got = _drive(multi, 3, 5, concurrent=True)
-        for i in ref:
-            for (wa, sa, ta, pa, _), (wb, sb, tb, pb, _) in zip(ref[i], got[i]):
-                np.testing.assert_allclose(np.asarray(wb), np.asarray(wa), atol=1e-4, rtol=0)
-                assert abs(sa - sb) < 1e-4 and abs(ta - tb) < 1e-4 and abs(pa - pb) < 1e-4
+        _assert_same_answers(ref, got)
         assert max(b for i in got for *_, b in got[i]) > 1
         sid = multi.create_session(None, instruction="Follow the road.")["session_id"]
         for t in range(5):
