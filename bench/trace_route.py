@@ -33,31 +33,26 @@ def _plan_speed(wp) -> float:
 
 
 def trace(client, scenario: str, seed: int, sensor_spec) -> dict:
-    from sim.drive import VehicleSim
+    from sim.drive import VehicleSim, drive_model
     sim = VehicleSim(scenario, seed, sensor_spec)
-    sid = client.create_session(sim.instruction).session_id
     ticks = []
-    try:
-        while not sim.done:
-            fr = sim.frame()
-            instr, notice = sim.pending_text()
-            r = client.step(sid, sim.step_index, fr, instruction=instr, notice=notice)
-            ex = sim.expert.act(sim.ego, [v for v in sim.env.road.vehicles if v is not sim.ego]
-                                + list(sim.env.road.objects))
-            mw = np.asarray(r.waypoints, dtype=np.float64)     # (5, 2) x right, y forward
-            ew = np.asarray(ex.waypoints, dtype=np.float64)
-            ticks.append({"step": sim.step_index, "s": round(float(sim.scorer.progress), 2),
-                          "speed": round(float(sim.ego.speed), 2),
-                          "model_v": round(_plan_speed(mw), 2),
-                          "expert_v": round(_plan_speed(ew), 2),
-                          "expert_target_v": round(float(ex.target_speed), 2),
-                          "dlat2": round(float(mw[1, 0] - ew[1, 0]), 2),
-                          "dlat4": round(float(mw[3, 0] - ew[3, 0]), 2),
-                          "d4": round(float(np.linalg.norm(mw[3] - ew[3])), 2),
-                          "steer": round(float(r.steer), 3), "end_fired": bool(r.end_fired)})
-            sim.apply(r.steer, r.throttle, r.brake, waypoints=r.waypoints)
-    finally:
-        client.close_session(sid)
+
+    def on_tick(sim, r):
+        sim.expert_action()               # the expert's plan from where the model put the car
+        ex = sim.last_expert
+        mw = np.asarray(r.waypoints, dtype=np.float64)         # (5, 2) x right, y forward
+        ew = np.asarray(ex.waypoints, dtype=np.float64)
+        ticks.append({"step": sim.step_index, "s": round(float(sim.scorer.progress), 2),
+                      "speed": round(float(sim.ego.speed), 2),
+                      "model_v": round(_plan_speed(mw), 2),
+                      "expert_v": round(_plan_speed(ew), 2),
+                      "expert_target_v": round(float(ex.target_speed), 2),
+                      "dlat2": round(float(mw[1, 0] - ew[1, 0]), 2),
+                      "dlat4": round(float(mw[3, 0] - ew[3, 0]), 2),
+                      "d4": round(float(np.linalg.norm(mw[3] - ew[3])), 2),
+                      "steer": round(float(r.steer), 3), "end_fired": bool(r.end_fired)})
+
+    drive_model(client, sim, on_tick=on_tick)
     res = sim.result()
     return {"scenario": scenario, "seed": seed, "ds": res.ds, "reason": res.reason,
             "junction": junction_outcome(sim), "instruction": sim.instruction, "ticks": ticks}

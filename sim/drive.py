@@ -523,9 +523,10 @@ class DriveReport:
                 "routes": [r.to_dict() for r in self.results]}
 
 
-def drive_model(client, sim: VehicleSim, max_steps: int | None = None) -> dict:
+def drive_model(client, sim: VehicleSim, max_steps: int | None = None, on_tick=None) -> dict:
     """Drive ``sim``'s route to its end with the server behind ``client`` (an SDK ``Client``):
-    one session, one step per tick with the navigator's texts, the answer's controls applied.
+    one session, one step per tick with the navigator's texts, the answer's controls applied
+    (``on_tick(sim, answer)``, if given, sees each answer before its controls are applied).
     A server error ends the route (reason ``error``). → per-route extras (session id,
     end_fired count and where each firing was — step, route progress, metres left of the
     instruction, mid-manoeuvre or not —, the server's mean step times, the error if any)."""
@@ -554,6 +555,8 @@ def drive_model(client, sim: VehicleSim, max_steps: int | None = None) -> dict:
                     "step": sim.step_index, "s": round(prog, 2),
                     "to_end_m": round(sim.instruction_end_m(), 2),
                     "mid_manoeuvre": any(a <= prog <= b for a, b in sim.manoeuvre_windows())})
+            if on_tick is not None:
+                on_tick(sim, r)
             sim.apply(r.steer, r.throttle, r.brake, waypoints=r.waypoints)
     finally:
         try:
