@@ -27,6 +27,7 @@ import hashlib
 import json
 import math
 import os
+import re
 import shutil
 import sys
 import time
@@ -86,6 +87,11 @@ class TrainConfig:
     # heading_scale · heading error (rad)] (frames whose dataset records no pose are skipped)
     lane_weight: float = 0.5
     heading_scale: float = 5.0
+    # train (and validate) on these routes only: a regular expression matched in full against
+    # each route's directory as dataset_index.txt names it (e.g. "roundabout-exit-2/seed00003");
+    # "" every route. The frame store and feature cache still cover the whole dataset, so one
+    # dataset serves stages trained on different mixes (make-model's encoder on the old mix)
+    routes: str = ""
     workers: int = 2                   # frame-store decoding processes
     threads: int = 0                   # torch threads (0: every core)
 
@@ -107,6 +113,10 @@ class TrainConfig:
             raise ValueError(f"val_fraction: must be in [0, 1), got {self.val_fraction}")
         if self.lr <= 0:
             raise ValueError(f"lr: must be > 0, got {self.lr}")
+        try:
+            re.compile(self.routes)
+        except re.error as e:
+            raise ValueError(f"routes: not a regular expression ({e}): {self.routes!r}") from None
         if not 0.0 <= self.wait_keep <= 1.0:
             raise ValueError(f"wait_keep: must be in [0, 1], got {self.wait_keep}")
         for name in ("lane_weight", "heading_scale", "end_pos_weight", "instruction_weight"):
@@ -139,6 +149,19 @@ TRAIN_PRESETS: dict[str, dict] = {
 def _is_val(route: str, fraction: float) -> bool:
     h = int(hashlib.sha1(route.encode()).hexdigest()[:8], 16)
     return (h % 10000) < fraction * 10000
+
+
+def _chosen_routes(store, pattern: str) -> list[int]:
+    """The store's route numbers whose directory (trailing "/" dropped) matches ``pattern`` in
+    full; every route for ""."""
+    if not pattern:
+        return list(range(len(store.routes)))
+    rx = re.compile(pattern)
+    chosen = [i for i, r in enumerate(store.routes) if rx.fullmatch(r.name.rstrip("/"))]
+    if not chosen:
+        raise ValueError(f"routes: {pattern!r} matches none of the dataset's "
+                         f"{len(store.routes)} routes (e.g. {store.routes[0].name!r})")
+    return chosen
 
 
 def _lr_at(step: int, c: TrainConfig) -> float:
@@ -338,8 +361,9 @@ def train(c: TrainConfig, progress: bool = True, stop_at: int | None = None) -> 
     from vldrive.sensors import SensorCodec
     lut = SensorCodec(cfg).lut
     store = build_frame_store(c.data, cfg, workers=c.workers, progress=progress)
-    train_routes = [i for i, r in enumerate(store.routes) if not _is_val(r.name, c.val_fraction)]
-    val_routes = [i for i, r in enumerate(store.routes) if _is_val(r.name, c.val_fraction)]
+    chosen = _chosen_routes(store, c.routes)
+    train_routes = [i for i in chosen if not _is_val(store.routes[i].name, c.val_fraction)]
+    val_routes = [i for i in chosen if _is_val(store.routes[i].name, c.val_fraction)]
     if not train_routes:
         raise ValueError("data: every route fell into the validation split")
     amp = dict(device_type="cpu", dtype=torch.bfloat16, enabled=c.bf16)
@@ -559,6 +583,7 @@ def train(c: TrainConfig, progress: bool = True, stop_at: int | None = None) -> 
     _plot(history, os.path.join(c.out, "loss.png"), c.stage)
     return {"out": final, "step": step, "wall_s": round(time.perf_counter() - t0, 1),
             "val": history["val"][-1] if history["val"] else None,
+            "routes": {"train": len(train_routes), "val": len(val_routes)},
             "train_loss_first": history["train"][0]["loss"] if history["train"] else None,
             "train_loss_last": history["train"][-1]["loss"] if history["train"] else None}
 

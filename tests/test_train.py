@@ -243,3 +243,34 @@ def test_lm_stage_instruction_head_learns_resumes_and_stays_out_of_the_export(ro
     h_a = json.loads((a / "history.json").read_text())["train"]
     np.testing.assert_allclose([r["loss"] for r in h_a], [r["loss"] for r in hist["train"]],
                                rtol=1e-3, atol=1e-5)
+
+
+def test_routes_option_trains_on_exactly_the_matching_routes(root, tmp_path):
+    """--routes REGEX: the run on route a alone is the run on a dataset that holds only route a
+    (same draws, same losses); a pattern that matches nothing, or is not a regex, is refused by
+    name before any step."""
+    import shutil
+    only_a = tmp_path / "only-a"
+    shutil.copytree(root, only_a, ignore=shutil.ignore_patterns(".vldrive"))
+    (only_a / "dataset_index.txt").write_text(
+        "".join(l + "\n" for l in (root / "dataset_index.txt").read_text().splitlines()
+                if l.startswith("routes/a ")))
+    nav = (root / "navigation_instruction_list.txt").read_text().splitlines()
+    (only_a / "navigation_instruction_list.txt").write_text(
+        "".join(l + "\n" for l in nav if '"routes/a"' in l))
+    kw = dict(steps=4, val_every=4, val_fraction=0.0)
+    filtered = train(_tc(root, tmp_path / "filtered", "tiny-encoder", routes=r"routes/a", **kw),
+                     progress=False)
+    alone = train(_tc(only_a, tmp_path / "alone", "tiny-encoder", **kw), progress=False)
+    every = train(_tc(root, tmp_path / "every", "tiny-encoder", **kw), progress=False)
+    assert filtered["routes"] == {"train": 1, "val": 0} and every["routes"]["train"] == 2
+    loss = {n: [r["loss"] for r in json.loads((tmp_path / n / "history.json").read_text())["train"]]
+            for n in ("filtered", "alone", "every")}
+    np.testing.assert_allclose(loss["filtered"], loss["alone"], rtol=1e-6)
+    assert not np.allclose(loss["filtered"], loss["every"], rtol=1e-3)
+    with pytest.raises(ValueError, match=r"^routes: 'routes/c' matches none of the dataset's 2 "):
+        train(_tc(root, tmp_path / "none", "tiny-encoder", routes="routes/c", **kw),
+              progress=False)
+    assert not (tmp_path / "none" / "history.json").exists()
+    with pytest.raises(ValueError, match=r"^routes: not a regular expression"):
+        TrainConfig(data=str(root), routes="routes/(a").validate()
