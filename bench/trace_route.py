@@ -11,6 +11,8 @@ controller (2 · ‖wp0 − wp1‖, LMDrive's), and how far apart the plans are 
 (signed lateral: + the model's plan lies to the right of the expert's). It separates "the
 model planned the wrong branch at the right speed" from "it planned the right branch too fast
 and the car ran wide" — two faults with different cures (data vs. speed / controller).
+Per contact (every route): the speed the expert would have asked for from the same states in
+the 3 s before, and where the other vehicle was — "did not yield" against "was run into".
 """
 from __future__ import annotations
 
@@ -40,6 +42,7 @@ def trace(client, scenario: str, seed: int, sensor_spec) -> dict:
     def on_tick(sim, r):
         sim.expert_action()               # the expert's plan from where the model put the car
         ex = sim.last_expert
+        near = _nearest_vehicle(sim)
         mw = np.asarray(r.waypoints, dtype=np.float64)         # (5, 2) x right, y forward
         ew = np.asarray(ex.waypoints, dtype=np.float64)
         ticks.append({"step": sim.step_index, "s": round(float(sim.scorer.progress), 2),
@@ -50,12 +53,57 @@ def trace(client, scenario: str, seed: int, sensor_spec) -> dict:
                       "dlat2": round(float(mw[1, 0] - ew[1, 0]), 2),
                       "dlat4": round(float(mw[3, 0] - ew[3, 0]), 2),
                       "d4": round(float(np.linalg.norm(mw[3] - ew[3])), 2),
-                      "steer": round(float(r.steer), 3), "end_fired": bool(r.end_fired)})
+                      "steer": round(float(r.steer), 3), "end_fired": bool(r.end_fired),
+                      "near": near})
 
     drive_model(client, sim, on_tick=on_tick)
     res = sim.result()
+    collisions = [i.to_dict() for i in sim.scorer.infractions if i.kind.startswith("collision")]
     return {"scenario": scenario, "seed": seed, "ds": res.ds, "reason": res.reason,
-            "junction": junction_outcome(sim), "instruction": sim.instruction, "ticks": ticks}
+            "junction": junction_outcome(sim), "instruction": sim.instruction, "ticks": ticks,
+            "collisions": collisions}
+
+
+def _nearest_vehicle(sim) -> dict | None:
+    """The other vehicle nearest the ego: where it is in the model frame (x right, ahead =
+    −y, m) and its speed — read at the tick before a contact, it says who ran into whom."""
+    from sim.expert import to_model_frame
+    ego = sim.ego
+    others = [v for v in sim.env.road.vehicles if v is not ego]
+    if not others:
+        return None
+    d = [float(np.linalg.norm(np.asarray(v.position) - np.asarray(ego.position))) for v in others]
+    v = others[int(np.argmin(d))]
+    x, y = to_model_frame(np.asarray(v.position)[None], ego.position, float(ego.heading))[0]
+    return {"x": round(float(x), 2), "ahead": round(float(-y), 2), "v": round(float(v.speed), 2),
+            "rel_heading": round(float((v.heading - ego.heading + np.pi) % (2 * np.pi) - np.pi), 2)}
+
+
+def collision_rows(t: dict) -> list[dict]:
+    """Per contact on route ``t``: the tick before it, and whether the expert, asked from the
+    model's own states over the 3 s before, would have yielded: its target speed fell more
+    than 2 m/s below the slowest the model's plan asked for in that time."""
+    by_step = {k["step"]: i for i, k in enumerate(t["ticks"])}
+    out = []
+    for c in t.get("collisions", ()):
+        i = by_step.get(c["step"] - 1, by_step.get(c["step"]))
+        if i is None:
+            continue
+        k = t["ticks"][i]
+        before = t["ticks"][max(0, i - 30):i + 1]
+        ex_min = min(b["expert_target_v"] for b in before)
+        model_min = min(b["model_v"] for b in before)
+        n = k.get("near") or {}
+        side = ("ahead" if n.get("ahead", 0) > 2.0 else "behind" if n.get("ahead", 0) < -2.0
+                else "beside") if n else "?"
+        out.append({"route": f"{t['scenario']} {t['seed']}", "step": c["step"], "kind": c["kind"],
+                    "s": k["s"], "speed": k["speed"], "model_v": k["model_v"],
+                    "expert_target_v": k["expert_target_v"], "expert_min_v_3s": ex_min,
+                    "model_min_v_3s": model_min, "partner": side, "partner_x": n.get("x"),
+                    "partner_ahead": n.get("ahead"), "partner_v": n.get("v"),
+                    "partner_rel_heading": n.get("rel_heading"),
+                    "expert_would_yield": ex_min < model_min - 2.0})
+    return out
 
 
 def split_at(t: dict, split_m: float) -> int | None:
@@ -92,7 +140,7 @@ def report(routes: list[dict], args) -> str:
                      f"{gap:+.2f} |")
     for t in routes:
         i = split_at(t, args.split_m)
-        if i is None:
+        if i is None or args.focus == "collisions":
             continue
         lines += [f"\n## {t['scenario']} seed {t['seed']}: the 4 s before and 2 s after\n",
                   "| step | s (m) | speed | model v | expert v | Δlat wp2 | Δlat wp4 | steer |",
@@ -101,6 +149,27 @@ def report(routes: list[dict], args) -> str:
             lines.append(f"| {k['step']} | {k['s']:.1f} | {k['speed']:.2f} | {k['model_v']:.2f} "
                          f"| {k['expert_v']:.2f} | {k['dlat2']:+.2f} | {k['dlat4']:+.2f} | "
                          f"{k['steer']:+.3f} |")
+    rows = [r for t in routes for r in collision_rows(t)]
+    if any("collisions" in t for t in routes):
+        stop = sum(r["expert_would_yield"] for r in rows)
+        lines += [f"\n## Collisions: {len(rows)} contacts on {len(routes)} routes\n",
+                  f"At the tick before each contact, and over the 3 s before it, the speed the "
+                  f"expert's plan asked for from the model's own states. \"Expert would yield\": "
+                  f"in those 3 s its target speed fell more than 2 m/s below the slowest the "
+                  f"model's plan asked for — the model did not yield where the expert would have "
+                  f"({stop} of {len(rows)}). The partner is the nearest other vehicle at that "
+                  f"tick (model frame: x right, ahead in metres; heading relative to the ego).\n",
+                  "| route | step | kind | s (m) | speed | model v | expert target v | expert min "
+                  "v (3 s) | model min v (3 s) | partner | x, ahead (m) | partner v | rel. heading "
+                  "(rad) | expert would yield |",
+                  "|---|---:|---|---:|---:|---:|---:|---:|---:|---|---:|---:|---:|---|"]
+        for r in rows:
+            lines.append(f"| {r['route']} | {r['step']} | {r['kind']} | {r['s']:.1f} | "
+                         f"{r['speed']:.2f} | {r['model_v']:.2f} | {r['expert_target_v']:.2f} | "
+                         f"{r['expert_min_v_3s']:.2f} | {r['model_min_v_3s']:.2f} | "
+                         f"{r['partner']} | {r['partner_x']}, {r['partner_ahead']} | "
+                         f"{r['partner_v']} | {r['partner_rel_heading']} | "
+                         f"{'yes' if r['expert_would_yield'] else 'no'} |")
     return "\n".join(lines) + "\n"
 
 
@@ -112,6 +181,8 @@ def main(argv=None) -> int:
     p.add_argument("--seeds", type=int, nargs="+", default=[103000, 103001, 103002],
                    help="route seeds (the eval suite's seed S uses 100000 + 1000·S + k)")
     p.add_argument("--split-m", type=float, default=2.0)
+    p.add_argument("--focus", choices=("split", "collisions"), default="split",
+                   help="collisions: leave out the per-route tables around the sideways split")
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--out", default="trace_route")
     p.add_argument("--report-only", action="store_true",
