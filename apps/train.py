@@ -92,6 +92,12 @@ class TrainConfig:
     # "" every route. The frame store and feature cache still cover the whole dataset, so one
     # dataset serves stages trained on different mixes (make-model's encoder on the old mix)
     routes: str = ""
+    # the training mix: "REGEX=W[,REGEX=W…]", each route (its directory, matched in full as for
+    # `routes`) drawn W times as often as otherwise — the first pattern it matches; 1 for none
+    # (frames in the encoder stage, clips in the LM stage; validation stays unweighted). E.g.
+    # "intersection-.*=2" gives intersections back the share of the clips they had before the
+    # roundabout and racetrack routes were added
+    sample_weights: str = ""
     workers: int = 2                   # frame-store decoding processes
     threads: int = 0                   # torch threads (0: every core)
 
@@ -113,6 +119,7 @@ class TrainConfig:
             raise ValueError(f"val_fraction: must be in [0, 1), got {self.val_fraction}")
         if self.lr <= 0:
             raise ValueError(f"lr: must be > 0, got {self.lr}")
+        parse_sample_weights(self.sample_weights)
         try:
             re.compile(self.routes)
         except re.error as e:
@@ -149,6 +156,55 @@ TRAIN_PRESETS: dict[str, dict] = {
 def _is_val(route: str, fraction: float) -> bool:
     h = int(hashlib.sha1(route.encode()).hexdigest()[:8], 16)
     return (h % 10000) < fraction * 10000
+
+
+def parse_sample_weights(spec: str) -> list[tuple["re.Pattern", float]]:
+    """"REGEX=W,…" → [(compiled REGEX, W)]; a bad pattern or weight is a ValueError naming
+    ``sample_weights``."""
+    out = []
+    for part in (p.strip() for p in spec.split(",")):
+        if not part:
+            continue
+        pat, eq, w = part.rpartition("=")
+        try:
+            weight = float(w)
+        except ValueError:
+            weight = float("nan")
+        if not eq or not pat or not weight > 0 or weight == float("inf"):
+            raise ValueError(f"sample_weights: {part!r} is not REGEX=W with a weight W > 0")
+        try:
+            out.append((re.compile(pat), weight))
+        except re.error as e:
+            raise ValueError(f"sample_weights: not a regular expression ({e}): {pat!r}") from None
+    return out
+
+
+def route_weights(store, spec: str) -> "np.ndarray | None":
+    """(n_routes,) the sampling weight of each of the store's routes under ``spec``
+    (parse_sample_weights); None for "" (uniform, and the draws of a run without weights)."""
+    import numpy as np
+    rules = parse_sample_weights(spec)
+    if not rules:
+        return None
+    w = np.ones(len(store.routes), np.float64)
+    for i, r in enumerate(store.routes):
+        for rx, weight in rules:
+            if rx.fullmatch(r.name.rstrip("/")):
+                w[i] = weight
+                break
+    return w
+
+
+def _mix_share(route_of, p_base, p_mix, weights) -> dict:
+    """The share of the draws that fall on the up- / down-weighted routes (weight ≠ 1), without
+    and with the weights; printed so that a run says what mix it trained on."""
+    import numpy as np
+    on = np.array([weights[r] != 1.0 for r in route_of])
+    out = {"unweighted": round(float(np.sum(np.asarray(p_base)[on])), 4),
+           "weighted": round(float(np.sum(np.asarray(p_mix)[on])), 4)}
+    print(f"[train] sample_weights: the routes they reweight take {out['weighted']:.1%} of the "
+          f"draws ({out['unweighted']:.1%} unweighted)", file=sys.stderr, flush=True)
+    return out
 
 
 def _chosen_routes(store, pattern: str) -> list[int]:
@@ -366,6 +422,8 @@ def train(c: TrainConfig, progress: bool = True, stop_at: int | None = None) -> 
     val_routes = [i for i in chosen if _is_val(store.routes[i].name, c.val_fraction)]
     if not train_routes:
         raise ValueError("data: every route fell into the validation split")
+    mix = route_weights(store, c.sample_weights)                        # (n_routes,) or None
+    mix_share = None
     amp = dict(device_type="cpu", dtype=torch.bfloat16, enabled=c.bf16)
 
     if c.stage == "encoder":
@@ -401,8 +459,18 @@ def train(c: TrainConfig, progress: bool = True, stop_at: int | None = None) -> 
                            "lane_lateral_l1": float(lat_l1.detach()),
                            "lane_heading_l1": float(head_l1.detach())}
 
+        p_tr = None
+        if mix is not None:
+            p_tr = np.array([mix[i] for i, _ in tr], np.float64)
+            p_tr /= p_tr.sum()
+            mix_share = _mix_share([i for i, _ in tr], np.full(len(tr), 1.0 / len(tr)), p_tr,
+                                   mix)
+
         def train_loss():
-            items = [tr[j] for j in rng.integers(0, len(tr), c.batch)]
+            if p_tr is None:              # the draws of every run before sample_weights
+                items = [tr[j] for j in rng.integers(0, len(tr), c.batch)]
+            else:
+                items = [tr[j] for j in rng.choice(len(tr), c.batch, p=p_tr)]
             return frame_loss(items)
 
         @torch.no_grad()
@@ -423,7 +491,12 @@ def train(c: TrainConfig, progress: bool = True, stop_at: int | None = None) -> 
         tr_e = [e for e in entries if e["route_no"] in set(train_routes)]
         va_e = [e for e in entries if e["route_no"] in set(val_routes)]
         sampler = ClipSampler(tr_e, notices, c.clip_frames, cfg.lm_frame_stride, c.p_end,
-                              cfg.mefa.memory_frames)
+                              cfg.mefa.memory_frames,
+                              route_weight=None if mix is None else (lambda i: mix[i]))
+        if mix is not None:
+            base = ClipSampler(tr_e, notices, c.clip_frames, cfg.lm_frame_stride, c.p_end,
+                               cfg.mefa.memory_frames).p
+            mix_share = _mix_share([e["route_no"] for e in tr_e], base, sampler.p, mix)
         vsampler = ClipSampler(va_e, notices, c.clip_frames, cfg.lm_frame_stride, c.p_end,
                                cfg.mefa.memory_frames) \
             if va_e else None
@@ -584,6 +657,7 @@ def train(c: TrainConfig, progress: bool = True, stop_at: int | None = None) -> 
     return {"out": final, "step": step, "wall_s": round(time.perf_counter() - t0, 1),
             "val": history["val"][-1] if history["val"] else None,
             "routes": {"train": len(train_routes), "val": len(val_routes)},
+            "mix_share": mix_share,
             "train_loss_first": history["train"][0]["loss"] if history["train"] else None,
             "train_loss_last": history["train"][-1]["loss"] if history["train"] else None}
 

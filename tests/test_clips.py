@@ -119,3 +119,18 @@ def test_a_notice_before_a_truncated_clip_is_carried_in():
     assert c.notices == [(4, "a")]
     c = s.clip(entry, 65, False)
     assert c.notices == [(4, "a"), (4 + 60 - 56, "b")]
+
+
+def test_route_weight_sets_each_routes_share_of_the_clips():
+    """route_weight multiplies an entry's length weight: route 1 at ×3 takes 3/4 of the clips
+    of two equal entries (and exactly that probability); all-zero weights are refused."""
+    a = _entry(0, 59)
+    b = dict(_entry(0, 59), route_path="route_1", route_no=1)
+    s = ClipSampler([a, b], {}, max_frames=20, stride=2, route_weight=lambda r: 3.0 if r else 1.0)
+    np.testing.assert_allclose(s.p, [0.25, 0.75])
+    rng = np.random.default_rng(0)
+    share = np.mean([s.sample(rng).route_no == 1 for _ in range(4000)])
+    assert abs(share - 0.75) < 0.03, share
+    assert ClipSampler([a, b], {}, max_frames=20).p.tolist() == [0.5, 0.5]
+    with pytest.raises(ValueError, match="^route_weight: every entry has weight 0"):
+        ClipSampler([a, b], {}, max_frames=20, route_weight=lambda r: 0.0)

@@ -274,3 +274,26 @@ def test_routes_option_trains_on_exactly_the_matching_routes(root, tmp_path):
     assert not (tmp_path / "none" / "history.json").exists()
     with pytest.raises(ValueError, match=r"^routes: not a regular expression"):
         TrainConfig(data=str(root), routes="routes/(a").validate()
+
+
+def test_sample_weights_reweight_the_draws_of_both_stages(root, tmp_path):
+    """--sample-weights "routes/b=3": route b's share of the draws is 3u / (3u + 1 − u) for its
+    unweighted share u, in the encoder stage (frames) and the LM stage (clips); the draws, and
+    so the losses, differ from the unweighted run's; bad specs are refused by name."""
+    kw = dict(steps=4, val_every=4, val_fraction=0.0)
+    for recipe, init in (("tiny-encoder", None), ("tiny-lm", "enc")):
+        extra = {} if init is None else {"init": str(tmp_path / "enc" / "model")}
+        w = train(_tc(root, tmp_path / f"{recipe}-w", recipe, sample_weights="routes/b=3",
+                      **kw, **extra), progress=False)
+        plain = train(_tc(root, tmp_path / ("enc" if init is None else f"{recipe}-plain"),
+                          recipe, **kw, **extra), progress=False)
+        u = w["mix_share"]["unweighted"]
+        assert 0.0 < u < 1.0 and plain["mix_share"] is None
+        assert w["mix_share"]["weighted"] == pytest.approx(3 * u / (3 * u + 1 - u), abs=1e-3)
+        loss = {n: [r["loss"] for r in json.loads((tmp_path / n / "history.json").read_text())
+                    ["train"]]
+                for n in (f"{recipe}-w", "enc" if init is None else f"{recipe}-plain")}
+        assert not np.allclose(*loss.values(), rtol=1e-4), recipe
+    for bad in ("routes/b", "routes/b=0", "routes/b=-1", "routes/b=x", "(=2", "=2"):
+        with pytest.raises(ValueError, match=r"^sample_weights: "):
+            TrainConfig(data=str(root), sample_weights=bad).validate()

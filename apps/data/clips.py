@@ -56,7 +56,9 @@ def load_entries(root: str, store: FrameStore, skip_bad_cases: bool = True) -> l
 class ClipSampler:
     def __init__(self, entries: list[dict], notices: dict[str, list[tuple[int, str]]],
                  max_frames: int = 80, stride: int = 2, p_end: float = 0.25,
-                 memory_frames: int = 0):
+                 memory_frames: int = 0, route_weight=None):
+        """``route_weight(route_no) -> float`` multiplies each entry's sampling weight (a
+        training mix: e.g. intersections ×2); None: every route alike."""
         if not entries:
             raise ValueError("no navigation entries to sample clips from")
         self.entries = entries
@@ -67,6 +69,10 @@ class ClipSampler:
         # longer instructions give more distinct clips, but a short turn instruction matters as
         # much as a long "follow the road": weight by length, capped at one full clip
         w = np.minimum(n, self.max_frames)
+        if route_weight is not None:
+            w = w * np.array([float(route_weight(e["route_no"])) for e in entries], np.float64)
+            if not w.sum() > 0:
+                raise ValueError("route_weight: every entry has weight 0")
         self.p = w / w.sum()
 
     def clip(self, entry: dict, last: int, end_label: bool) -> ClipSpec:
