@@ -13,6 +13,7 @@ The JSON is rewritten after every (split, seed), so a run cut short keeps what i
         [--seeds 3 4 5] [--floor-splits tiny] [--no-expert] [--baseline OLD.json]
         [--out bench/results/closed_loop] [--notes NOTES.md] [--title TEXT] [--threads T]
     .venv/bin/python bench/closed_loop.py --merge A.json B.json … [--baseline OLD.json] --out …
+(--merge also takes `vldrive eval --json` outputs as they are, one suite seed each.)
 """
 from __future__ import annotations
 
@@ -89,6 +90,28 @@ def summary(results: dict, baseline: dict | None) -> str:
     return "\n".join(lines) + "\n\n" + "\n".join(verdicts) + "\n"
 
 
+def _from_eval_json(run: dict) -> dict:
+    """A `vldrive eval --json` output (one suite seed, its splits, "meta") → this script's own
+    JSON shape, so --merge takes runs driven by `vldrive eval` directly (e.g. the ablations')."""
+    m = run["meta"]
+    seed = str(m["seed"])
+    splits = [k for k in run if k != "meta"]
+    drivers = m.get("drivers") or []
+    cmd_tail = ((f" --checkpoint {m['checkpoint']}" if m.get("checkpoint") else "")
+                + ("" if "floor" in drivers else " --no-floor")
+                + ("" if "expert" in drivers else " --no-expert"))
+    table = format_table(run)
+    out = {"commands": [], "results": {}, "blocks": {}}
+    for sp in splits:
+        cmd = f"vldrive eval --split {sp} --seed {seed}{cmd_tail} --json"
+        out["commands"].append(cmd)
+        out["results"].setdefault(sp, {})[seed] = run[sp]
+        out["blocks"].setdefault(sp, {})[seed] = (
+            f"### {sp}, suite seed {seed} ({m.get('wall_s', 0):.0f} s)\n\n`{cmd}`\n\n"
+            f"```\n{table}\n```\n")
+    return out
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -129,6 +152,8 @@ def main(argv=None) -> int:
         for path in args.merge:
             with open(path) as f:
                 run = json.load(f)
+            if "results" not in run and "meta" in run:
+                run = _from_eval_json(run)
             commands += run.get("commands", [run.get("argv", "")])
             for sp, by_seed in run["results"].items():
                 results.setdefault(sp, {}).update(by_seed)
@@ -156,7 +181,8 @@ def main(argv=None) -> int:
         [sp for sp in results if sp not in ("tiny", "short", "long")]
     results = {sp: dict(sorted(results[sp].items(), key=lambda kv: int(kv[0]))) for sp in order}
     save_json()
-    runs = "; ".join(f"`python bench/closed_loop.py {c}`" for c in commands)
+    runs = "; ".join(f"`{c}`" if c.startswith("vldrive ") else f"`python bench/closed_loop.py {c}`"
+                     for c in commands)
     head = (f"# {args.title}\n\n"
             f"Produced by {runs} on {platform.machine()}, "
             f"{os.cpu_count()} cores, {time.strftime('%Y-%m-%d')}. Route seeds are held out from "
