@@ -170,6 +170,9 @@ def report(routes: list[dict], args) -> str:
                          f"{r['partner']} | {r['partner_x']}, {r['partner_ahead']} | "
                          f"{r['partner_v']} | {r['partner_rel_heading']} | "
                          f"{'yes' if r['expert_would_yield'] else 'no'} |")
+    if getattr(args, "notes", None) and os.path.isfile(args.notes):
+        with open(args.notes) as f:
+            lines += ["", f.read()]
     return "\n".join(lines) + "\n"
 
 
@@ -183,6 +186,7 @@ def main(argv=None) -> int:
     p.add_argument("--split-m", type=float, default=2.0)
     p.add_argument("--focus", choices=("split", "collisions"), default="split",
                    help="collisions: leave out the per-route tables around the sideways split")
+    p.add_argument("--notes", default=None, help="a markdown file appended to the report")
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--out", default="trace_route")
     p.add_argument("--report-only", action="store_true",
