@@ -113,9 +113,22 @@ def split_at(t: dict, split_m: float) -> int | None:
     return None
 
 
+def _command_line() -> str:
+    """This run's arguments less the report's own (--report-only, --notes FILE)."""
+    out, skip = [], False
+    for a in sys.argv[1:]:
+        if skip:
+            skip = False
+        elif a == "--notes":
+            skip = True
+        elif a != "--report-only" and not a.startswith("--notes="):
+            out.append(a)
+    return " ".join(out)
+
+
 def report(routes: list[dict], args) -> str:
     lines = ["# Where the closed loop leaves the expert's plan\n",
-             f"Produced by `python bench/trace_route.py {' '.join(a for a in sys.argv[1:] if a != '--report-only')}`: checkpoint "
+             f"Produced by `python bench/trace_route.py {_command_line()}`: checkpoint "
              f"`{args.checkpoint}`. Per tick the model's answer and the expert's plan from the "
              f"same state; `v` columns are the speed each plan asks for (m/s), `Δlat` the "
              f"model's waypoint minus the expert's, sideways (m, + right).\n",
