@@ -168,6 +168,9 @@ def report(args, res: dict) -> str:
                               if k in r["model"].get("by_scenario", {})]
                         cells.append(f"{statistics.mean(xs):.1f}" if xs else "–")
                     lines.append(f"| {LABEL[v]} | " + " | ".join(cells) + " |")
+    if getattr(args, "notes", None) and os.path.isfile(args.notes):
+        with open(args.notes) as f:
+            lines += ["", f.read()]
     return "\n".join(lines) + "\n"
 
 
@@ -194,6 +197,8 @@ def main(argv=None) -> int:
     p.add_argument("--out", default=os.path.join(ROOT, "bench", "results", "ablations"))
     p.add_argument("--report-only", action="store_true",
                    help="rewrite the report from the work directory's results; run nothing")
+    p.add_argument("--notes", default=None,
+                   help="a markdown file appended to the report (a reading of it)")
     args = p.parse_args(argv)
     os.makedirs(args.work, exist_ok=True)
     state_path = os.path.join(args.work, "ablations.json")
