@@ -90,7 +90,7 @@ class TrainConfig:
     # train (and validate) on these routes only: a regular expression matched in full against
     # each route's directory as dataset_index.txt names it (e.g. "roundabout-exit-2/seed00003");
     # "" every route. The frame store and feature cache still cover the whole dataset, so one
-    # dataset serves stages trained on different mixes (make-model's encoder on the old mix)
+    # dataset serves stages trained on different mixes (e.g. an encoder on an older mix)
     routes: str = ""
     # the training mix: "REGEX=W[,REGEX=W…]", each route (its directory, matched in full as for
     # `routes`) drawn W times as often as otherwise — the first pattern it matches; 1 for none
@@ -494,9 +494,8 @@ def train(c: TrainConfig, progress: bool = True, stop_at: int | None = None) -> 
                               cfg.mefa.memory_frames,
                               route_weight=None if mix is None else (lambda i: mix[i]))
         if mix is not None:
-            base = ClipSampler(tr_e, notices, c.clip_frames, cfg.lm_frame_stride, c.p_end,
-                               cfg.mefa.memory_frames).p
-            mix_share = _mix_share([e["route_no"] for e in tr_e], base, sampler.p, mix)
+            mix_share = _mix_share([e["route_no"] for e in tr_e], sampler.p_unweighted,
+                                   sampler.p, mix)
         vsampler = ClipSampler(va_e, notices, c.clip_frames, cfg.lm_frame_stride, c.p_end,
                                cfg.mefa.memory_frames) \
             if va_e else None

@@ -69,6 +69,7 @@ class ClipSampler:
         # longer instructions give more distinct clips, but a short turn instruction matters as
         # much as a long "follow the road": weight by length, capped at one full clip
         w = np.minimum(n, self.max_frames)
+        self.p_unweighted = w / w.sum()
         if route_weight is not None:
             w = w * np.array([float(route_weight(e["route_no"])) for e in entries], np.float64)
             if not w.sum() > 0:
