@@ -189,10 +189,16 @@ def route_weights(store, spec: str) -> "np.ndarray | None":
     w = np.ones(len(store.routes), np.float64)
     for i, r in enumerate(store.routes):
         for rx, weight in rules:
-            if rx.fullmatch(r.name.rstrip("/")):
+            if _route_matches(rx, r.name):
                 w[i] = weight
                 break
     return w
+
+
+def _route_matches(rx: "re.Pattern", route: str) -> bool:
+    """A route's directory as dataset_index.txt names it (a trailing "/" dropped) matches
+    ``rx`` in full: the one rule of --routes and --sample-weights."""
+    return rx.fullmatch(route.rstrip("/")) is not None
 
 
 def _mix_share(route_of, p_base, p_mix, weights) -> dict:
@@ -213,7 +219,7 @@ def _chosen_routes(store, pattern: str) -> list[int]:
     if not pattern:
         return list(range(len(store.routes)))
     rx = re.compile(pattern)
-    chosen = [i for i, r in enumerate(store.routes) if rx.fullmatch(r.name.rstrip("/"))]
+    chosen = [i for i, r in enumerate(store.routes) if _route_matches(rx, r.name)]
     if not chosen:
         raise ValueError(f"routes: {pattern!r} matches none of the dataset's "
                          f"{len(store.routes)} routes (e.g. {store.routes[0].name!r})")
