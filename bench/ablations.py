@@ -6,8 +6,8 @@ seeds → bench/results/ablations.{md,json}.
     .venv/bin/python bench/ablations.py --data .cache/model/data \\
         --encoder .cache/model/encoder/model [--work .cache/ablations] [--recipe mini-lm] \\
         [--steps N] [--variants full ccdp mefa ddia] [--splits tiny short] [--seeds 3 4 5] \\
-        [--train-args "--instruction-weight 0.5"] [--jobs 2] [--jobs-while-training 1]
-        [--report-only]
+        [--train-args "--instruction-weight 0.5"] [--train-seeds 0 1 2] [--jobs 2]
+        [--jobs-while-training 1] [--report-only]
 
 Each closed-loop run is its own `vldrive eval --json` process on one torch thread; while a
 row trains, --jobs-while-training runs of the rows already trained go on beside it. A row's
@@ -17,6 +17,11 @@ already in the JSON is not driven again (run it again after an interruption). w/
 plain causal attention: it has no cache that stays exact as frames leave the window, so it is
 served as LMDrive serves its LLM, the window's sequence run again at every step
 (VLDrive._causal_last_hidden) — slower per step, the same closed loop.
+
+--train-seeds trains every variant once per training seed (the run of seed 0 in WORK/VARIANT,
+of seed N in WORK/VARIANT-sN) and pools them: one training run's closed loop moved by 14–24 DS
+with its seed alone (issue 14), so a row is the mean ± std over training seeds of each run's
+mean over the suite seeds, with every run's own mean beside it.
 """
 from __future__ import annotations
 
@@ -40,9 +45,20 @@ PAPER = {"full": (39.8, 49.1, 0.83), "ccdp": (35.5, 45.3, 0.78), "mefa": (35.9, 
 LABEL = {"full": "VLDrive (full)", "ccdp": "w/o CCDP", "mefa": "w/o MEFA", "ddia": "w/o DDIA"}
 
 
-def train_cmd(args, v: str) -> list[str]:
+def run_name(v: str, train_seed: int) -> str:
+    """The work directory (and results key) of variant v trained with seed train_seed: seed 0
+    keeps the variant's bare name, so the runs of a single-seed table are reused as they are."""
+    return v if train_seed == 0 else f"{v}-s{train_seed}"
+
+
+def runs_of(args, v: str) -> list[str]:
+    return [run_name(v, t) for t in args.train_seeds]
+
+
+def train_cmd(args, run: str) -> list[str]:
+    v, _, ts = run.partition("-s")
     cmd = [sys.executable, "-m", "apps.cli", "train", "--recipe", args.recipe, "--data",
-           args.data, "--out", os.path.join(args.work, v), "--seed", "0", "--init",
+           args.data, "--out", os.path.join(args.work, run), "--seed", ts or "0", "--init",
            args.encoder, "--no-progress", *shlex.split(args.train_args)]
     if v != "full":
         cmd += ["--ablate", v]
@@ -95,52 +111,93 @@ def _match(rows: list[dict], key: str) -> str:
     return f"{hit / n:.0%} ({round(hit)}/{n})"
 
 
+def _run_rows(res: dict, run: str, sp: str, seeds: list) -> tuple[list[str], list[dict]]:
+    by_seed = res.get("eval", {}).get(run, {}).get(sp, {})
+    got = [str(s) for s in seeds if str(s) in by_seed]
+    return got, [by_seed[s] for s in got]
+
+
+def _pooled(per_run: list[list[float | None]]) -> str:
+    """One training seed: mean ± std over the suite seeds. Several: mean ± std over training
+    seeds of each run's mean over the suite seeds (the spread a recipe is read against)."""
+    per_run = [[x for x in xs if x is not None] for xs in per_run]
+    per_run = [xs for xs in per_run if xs]
+    if len(per_run) <= 1:
+        return _ms(per_run[0] if per_run else [])
+    return _ms([statistics.mean(xs) for xs in per_run])
+
+
+def seed_note(c: dict) -> str:
+    return f" (training seed {c['seed']})"
+
+
 def report(args, res: dict) -> str:
     full_cmd = " ".join(train_cmd(args, "full")[1:]).replace(f"--out {args.work}/full ", "")
+    multi = len(args.train_seeds) > 1
+    over = (f"training seeds {', '.join(map(str, args.train_seeds))} (mean ± std over training "
+            f"seeds of each run's mean over suite seeds {', '.join(map(str, args.seeds))}; each "
+            f"run's own mean in the next column" if multi else
+            f"suite seeds {', '.join(map(str, args.seeds))} (mean ± std over seeds")
     lines = ["# Ablations in closed loop (paper Table 3)\n",
              f"Produced by `python bench/ablations.py {shlex.join(res.get('argv', sys.argv[1:]))}` on "
              f"{platform.machine()}, {os.cpu_count()} cores, {time.strftime('%Y-%m-%d')}: the "
              f"LM stage (recipe `{args.recipe}`{f', {args.steps} steps' if args.steps else ''}"
              f"{f', `{args.train_args}`' if args.train_args else ''}) "
-             f"on the frozen encoder `{args.encoder}`, same data and seed for every row "
-             f"(`python {full_cmd} [--ablate ccdp|mefa|ddia]`); "
-             f"suite seeds {', '.join(map(str, args.seeds))} (mean ± std over seeds; match "
-             f"rates and counts pooled over seeds). Expert DS is the same simulator's "
-             f"reference driver on the same routes.\n"]
+             f"on the frozen encoder `{args.encoder}`, same data and "
+             f"{'training seeds' if multi else 'seed'} for every row "
+             f"(`python {full_cmd} [--ablate ccdp|mefa|ddia]`"
+             f"{', `--seed N` for training seed N' if multi else ''}); "
+             f"{over}; match rates and counts pooled over all runs and seeds). Expert DS is the "
+             f"same simulator's reference driver on the same routes.\n"]
+    runs = {v: runs_of(args, v) for v in args.variants}
     for v in args.variants:  # a run reused from elsewhere (same command, another --out)
-        tj = os.path.join(args.work, v, "ckpt", "trainer.json")
-        if os.path.isfile(tj):
+        for run in runs[v]:
+            tj = os.path.join(args.work, run, "ckpt", "trainer.json")
+            if not os.path.isfile(tj):
+                continue
             with open(tj) as f:
                 c = json.load(f)["config"]
-            if os.path.normpath(c["out"]) != os.path.normpath(os.path.join(args.work, v)):
-                lines.append(f"{LABEL[v]}: the run `{c['out']}` (copied in; its recorded "
+            if os.path.normpath(c["out"]) != os.path.normpath(os.path.join(args.work, run)):
+                lines.append(f"{LABEL[v]}{seed_note(c) if multi else ''}: "
+                             f"the run `{c['out']}` (copied in; its recorded "
                              f"configuration: {c['steps']} steps, init `{c['init']}`, "
                              f"ablate `{c['ablate'] or 'none'}`, instruction weight "
                              f"{c.get('instruction_weight', 0.0)}, seed {c['seed']}).\n")
+    means: dict[str, float] = {}
     for sp in args.splits:
         lines += [f"\n## {sp} split\n",
-                  "| variant | DS | RC | IS | model / expert DS | completed | collisions | "
+                  "| variant | DS |" + (" DS per training seed |" if multi else "") +
+                  " RC | IS | model / expert DS | completed | collisions | "
                   "turn match | exit match | end flag fired (mid-manoeuvre) | "
                   "val waypoint L1 (m) | kept ratio | paper DS / RC / IS |",
-                  "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
+                  "|---|---:|" + ("---:|" if multi else "") +
+                  "---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
         for v in args.variants:
-            val = res.get("val", {}).get(v, {})
-            by_seed = res.get("eval", {}).get(v, {}).get(sp, {})
-            seeds = [str(s) for s in args.seeds if str(s) in by_seed]
-            rows = [by_seed[s] for s in seeds]
+            vals = [res.get("val", {}).get(run, {}) for run in runs[v]]
+            per = [(run, *_run_rows(res, run, sp, args.seeds)) for run in runs[v]]
+            rows = [r for _, _, rs in per for r in rs]
             pd = PAPER.get(v)
             paper = f"{pd[0]} / {pd[1]} / {pd[2]}" if pd else "–"
-            vl = f"{val['waypoint_l1']:.3f}" if "waypoint_l1" in val else "–"
-            kr = f"{val['kept_ratio']:.2f}" if "kept_ratio" in val else "–"
+            l1 = [x["waypoint_l1"] for x in vals if "waypoint_l1" in x]
+            kept = [x["kept_ratio"] for x in vals if "kept_ratio" in x]
+            vl = f"{statistics.mean(l1):.3f}" if l1 else "–"
+            kr = f"{statistics.mean(kept):.2f}" if kept else "–"
             if not rows:
-                lines.append(f"| {LABEL[v]} | not run | | | | | | | | | {vl} | {kr} | {paper} |")
+                lines.append(f"| {LABEL[v]} | not run |" + (" |" if multi else "") +
+                             f" | | | | | | | | {vl} | {kr} | {paper} |")
                 continue
-            done = "" if len(rows) == len(args.seeds) else f" (seeds {', '.join(seeds)} only)"
+            short = [f"{run} (seeds {', '.join(got)} only)" if got else f"{run} (not run)"
+                     for run, got, _ in per if len(got) != len(args.seeds)]
+            done = f" ({'; '.join(short)})" if short else ""
+            ds = [[r["model"]["ds"] for r in rs] for _, _, rs in per]
+            means[f"{v}/{sp}"] = statistics.mean(
+                statistics.mean(xs) for xs in ds if xs) if any(ds) else float("nan")
+            each = " / ".join(f"{statistics.mean(xs):.1f}" if xs else "–" for xs in ds)
             lines.append(
-                f"| {LABEL[v]}{done} | {_ms([r['model']['ds'] for r in rows])} | "
-                f"{_ms([r['model']['rc'] for r in rows])} | "
-                f"{_ms([r['model']['is'] for r in rows])} | "
-                f"{_ms([_ratio(res, sp, s, r) for s, r in zip(seeds, rows)])} | "
+                f"| {LABEL[v]}{done} | {_pooled(ds)} |" + (f" {each} |" if multi else "") +
+                f" {_pooled([[r['model']['rc'] for r in rs] for _, _, rs in per])} | "
+                f"{_pooled([[r['model']['is'] for r in rs] for _, _, rs in per])} | "
+                f"{_pooled([[_ratio(res, sp, s, r) for s, r in zip(got, rs)] for _, got, rs in per])} | "
                 f"{sum(r['model']['completed'] for r in rows)}/"
                 f"{sum(r['model']['routes'] for r in rows)} | "
                 f"{sum(r['model']['collisions'] for r in rows)} | "
@@ -148,23 +205,23 @@ def report(args, res: dict) -> str:
                 f"{sum(r['model'].get('end_fired', 0) for r in rows)} "
                 f"({sum(r['model'].get('end_fired_mid_manoeuvre', 0) for r in rows)}) | "
                 f"{vl} | {kr} | {paper} |")
-        order = sorted((v for v in args.variants if res.get("eval", {}).get(v, {}).get(sp)),
-                       key=lambda v: -statistics.mean(
-                           r["model"]["ds"] for r in res["eval"][v][sp].values()))
+        order = sorted((v for v in args.variants if f"{v}/{sp}" in means),
+                       key=lambda v: -means[f"{v}/{sp}"])
         if order:
             lines.append(f"\nOrdering by DS here: {' > '.join(LABEL[v] for v in order)}; "
                          f"the paper's: {' > '.join(LABEL[v] for v in sorted(PAPER, key=lambda v: -PAPER[v][0]))}.")
-            scen = sorted({k for v in order for r in res["eval"][v][sp].values()
+            all_rows = {v: [r for run in runs[v] for r in _run_rows(res, run, sp, args.seeds)[1]]
+                        for v in order}
+            scen = sorted({k for v in order for r in all_rows[v]
                            for k in r["model"].get("by_scenario", {})})
             if scen:
-                lines += ["\nDS by scenario (mean over seeds):\n",
+                lines += [f"\nDS by scenario (mean over {'runs and ' if multi else ''}seeds):\n",
                           "| variant | " + " | ".join(scen) + " |",
                           "|---|" + "---:|" * len(scen)]
                 for v in order:
-                    rs = list(res["eval"][v][sp].values())
                     cells = []
                     for k in scen:
-                        xs = [r["model"]["by_scenario"][k]["ds"] for r in rs
+                        xs = [r["model"]["by_scenario"][k]["ds"] for r in all_rows[v]
                               if k in r["model"].get("by_scenario", {})]
                         cells.append(f"{statistics.mean(xs):.1f}" if xs else "–")
                     lines.append(f"| {LABEL[v]} | " + " | ".join(cells) + " |")
@@ -194,12 +251,17 @@ def main(argv=None) -> int:
                    choices=list(PAPER))
     p.add_argument("--splits", nargs="+", default=["tiny", "short"])
     p.add_argument("--seeds", type=int, nargs="+", default=[3, 4, 5])
+    p.add_argument("--train-seeds", type=int, nargs="+", default=[0],
+                   help="train every variant once per seed and pool the runs (seed 0 in "
+                        "WORK/VARIANT, seed N in WORK/VARIANT-sN)")
     p.add_argument("--out", default=os.path.join(ROOT, "bench", "results", "ablations"))
     p.add_argument("--report-only", action="store_true",
                    help="rewrite the report from the work directory's results; run nothing")
     p.add_argument("--notes", default=None,
                    help="a markdown file appended to the report (a reading of it)")
     args = p.parse_args(argv)
+    if len(set(args.train_seeds)) != len(args.train_seeds) or min(args.train_seeds) < 0:
+        p.error(f"--train-seeds: distinct seeds >= 0, got {args.train_seeds}")
     os.makedirs(args.work, exist_ok=True)
     state_path = os.path.join(args.work, "ablations.json")
     res = json.load(open(state_path)) if os.path.isfile(state_path) else {}
@@ -224,7 +286,8 @@ def main(argv=None) -> int:
     # Training runs one variant at a time in the background while the closed-loop runs of the
     # variants already trained (and the expert's, once per split and seed) fill the other
     # slots: --jobs-while-training of them beside a training run, --jobs once it is done.
-    to_train = [v for v in args.variants if model_of(args, v) is None]
+    all_runs = [r for v in args.variants for r in runs_of(args, v)]
+    to_train = [r for r in all_runs if model_of(args, r) is None]
     training: tuple[str, subprocess.Popen] | None = None
     running: dict[tuple, subprocess.Popen] = {}
     failed: list[str] = []
@@ -232,7 +295,7 @@ def main(argv=None) -> int:
     def pending() -> list[tuple]:
         todo = [("expert", sp, s) for sp in args.splits for s in args.seeds
                 if str(s) not in res.get("expert", {}).get(sp, {})]
-        todo += [(v, sp, s) for v in args.variants if model_of(args, v) and
+        todo += [(v, sp, s) for v in all_runs if model_of(args, v) and
                  (not training or training[0] != v)
                  for sp in args.splits for s in args.seeds
                  if str(s) not in res.get("eval", {}).get(v, {}).get(sp, {})]
@@ -255,7 +318,7 @@ def main(argv=None) -> int:
         save()
 
     env = dict(os.environ, OMP_WAIT_POLICY="PASSIVE")
-    for v in args.variants:
+    for v in all_runs:
         if model_of(args, v):
             res.setdefault("val", {})[v] = val_of(args, v)
     save()
