@@ -496,14 +496,18 @@ def train(c: TrainConfig, progress: bool = True, stop_at: int | None = None) -> 
         notices = lmdrive.read_notices(os.path.join(c.data, "notice_instruction_list.json"))
         tr_e = [e for e in entries if e["route_no"] in set(train_routes)]
         va_e = [e for e in entries if e["route_no"] in set(val_routes)]
+        # w/o DDIA is served its window's sequence run again each step: its clips hold at
+        # most the window's LM frames, so no trained frame sees one the server has evicted
+        max_lm = cfg.frame_window if cfg.lm.attention == "causal" else 0
         sampler = ClipSampler(tr_e, notices, c.clip_frames, cfg.lm_frame_stride, c.p_end,
                               cfg.mefa.memory_frames,
-                              route_weight=None if mix is None else (lambda i: mix[i]))
+                              route_weight=None if mix is None else (lambda i: mix[i]),
+                              max_lm_frames=max_lm)
         if mix is not None:
             mix_share = _mix_share([e["route_no"] for e in tr_e], sampler.p_unweighted,
                                    sampler.p, mix)
         vsampler = ClipSampler(va_e, notices, c.clip_frames, cfg.lm_frame_stride, c.p_end,
-                               cfg.mefa.memory_frames) \
+                               cfg.mefa.memory_frames, max_lm_frames=max_lm) \
             if va_e else None
         K = cfg.heads.num_waypoints
         if c.train_encoder:

@@ -66,6 +66,55 @@ def test_a_served_session_replayed_through_the_training_path(model, window):
     assert old_layout_differs
 
 
+def test_without_ddia_clips_hold_the_window_and_replay_as_served(model):
+    """w/o DDIA (plain causal attention) is served its window's sequence run again each step
+    (VLDrive._causal_last_hidden). Clips cut to the window's LM frames (max_lm_frames, what
+    apps/train.py sets for that row) replay the served session, past eviction too; an uncut
+    clip lets its last frames see evicted ones and does not."""
+    import copy
+
+    from vldrive.config import ablate
+    m = copy.deepcopy(model)
+    ablate(m.cfg, "ddia")
+    m.eval()
+    T, window = 17, 4
+    e, Z = m.cfg.encoder, m.cfg.mefa.memory_frames
+    feats = torch.randn(1, T, e.n_tokens, e.d_model, generator=torch.Generator().manual_seed(7))
+    st = m.new_session(frame_window=window, lm_frame_stride=2)
+    m.set_instruction(st, INSTR)
+    served = [m.step([st], feats[:, t], clear_on_end=False)[0] for t in range(T)]
+    assert any(o.evicted_frames for o in served)
+    cut = ClipSampler([_entry(0, T - 1)], {}, max_frames=T, stride=2, memory_frames=Z,
+                      max_lm_frames=window)
+    uncut = ClipSampler([_entry(0, T - 1)], {}, max_frames=T, stride=2, memory_frames=Z)
+    uncut_differs = False
+    for last in range(T):
+        outs = []
+        for sampler in (cut, uncut):
+            spec = sampler.clip(_entry(0, T - 1), last, False)
+            with torch.no_grad():
+                outs.append(m.forward_clip(feats[:, spec.frames], [[(spec.warm, INSTR)]],
+                                           lm_frames=torch.from_numpy(spec.lm)[None],
+                                           window=window, sample=False, lm_only=True))
+            if sampler is cut:
+                assert 1 <= spec.lm.sum() <= window and spec.lm[spec.warm]
+        new, old = outs
+        assert (new.waypoints[0, -1] - served[last].waypoints).abs().max() <= TOL, last
+        assert (new.end_logits[0, -1] - served[last].end_logits).abs().max() <= TOL, last
+        uncut_differs |= bool((old.waypoints[0, -1] - served[last].waypoints).abs().max() > 1e-3)
+    assert uncut_differs
+
+
+def test_max_lm_frames_keeps_the_last_lm_frames_and_the_phase():
+    s = ClipSampler([_entry(3, 40)], {}, max_frames=30, stride=2, memory_frames=4,
+                    max_lm_frames=3)
+    c = s.clip(_entry(3, 40), 30, False)        # LM frames ... 25, 27, 29, 30: keep the last 3
+    assert [int(f) for f, m in zip(c.frames, c.lm) if m] == [27, 29, 30]
+    assert c.frames[c.warm] == 27 and c.warm == 4 and c.frames[0] == 23
+    c = s.clip(_entry(3, 40), 29, False)
+    assert [int(f) for f, m in zip(c.frames, c.lm) if m] == [25, 27, 29]
+
+
 INSTR_B = [11, 12, 13]
 NOTICE = [7, 8, 99]
 

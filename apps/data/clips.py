@@ -56,15 +56,20 @@ def load_entries(root: str, store: FrameStore, skip_bad_cases: bool = True) -> l
 class ClipSampler:
     def __init__(self, entries: list[dict], notices: dict[str, list[tuple[int, str]]],
                  max_frames: int = 80, stride: int = 2, p_end: float = 0.25,
-                 memory_frames: int = 0, route_weight=None):
+                 memory_frames: int = 0, route_weight=None, max_lm_frames: int = 0):
         """``route_weight(route_no) -> float`` multiplies each entry's sampling weight (a
-        training mix: e.g. intersections ×2); None: every route alike."""
+        training mix: e.g. intersections ×2); None: every route alike. ``max_lm_frames`` > 0
+        cuts a clip from the front to its last that many LM frames (the frames before become
+        memory-only warm-up, as the server's memory bank still holds them): a model with plain
+        causal attention (w/o DDIA) is served its window's sequence run again each step, so a
+        clip longer than the window would train contexts it is never served."""
         if not entries:
             raise ValueError("no navigation entries to sample clips from")
         self.entries = entries
         self.notices = notices
         self.max_frames, self.stride, self.p_end = int(max_frames), int(stride), float(p_end)
         self.memory_frames = int(memory_frames)
+        self.max_lm_frames = int(max_lm_frames)
         n = np.array([e["end_frame"] - e["start_frame"] + 1 for e in entries], np.float64)
         # longer instructions give more distinct clips, but a short turn instruction matters as
         # much as a long "follow the road": weight by length, capped at one full clip
@@ -79,6 +84,10 @@ class ClipSampler:
     def clip(self, entry: dict, last: int, end_label: bool) -> ClipSpec:
         start = int(entry["start_frame"])
         first = max(start, last - self.max_frames + 1)
+        if self.max_lm_frames:
+            cand = np.arange(first, last + 1)
+            lm_at = cand[self.lm_mask(cand, start)]
+            first = int(lm_at[max(0, len(lm_at) - self.max_lm_frames)])
         # the memory bank as the server holds it: it keeps the last Z sensor frames across
         # instructions, so up to Z frames before the clip (of this route, the previous
         # instruction's too) lead it as memory-only frames (never in the LM, no targets)
