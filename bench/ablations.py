@@ -218,13 +218,20 @@ def report(args, res: dict) -> str:
                 lines += [f"\nDS by scenario (mean over {'runs and ' if multi else ''}seeds):\n",
                           "| variant | " + " | ".join(scen) + " |",
                           "|---|" + "---:|" * len(scen)]
-                for v in order:
-                    cells = []
+                def cells(rows):
+                    out = []
                     for k in scen:
-                        xs = [r["model"]["by_scenario"][k]["ds"] for r in all_rows[v]
+                        xs = [r["model"]["by_scenario"][k]["ds"] for r in rows
                               if k in r["model"].get("by_scenario", {})]
-                        cells.append(f"{statistics.mean(xs):.1f}" if xs else "–")
-                    lines.append(f"| {LABEL[v]} | " + " | ".join(cells) + " |")
+                        out.append(f"{statistics.mean(xs):.1f}" if xs else "–")
+                    return " | ".join(out)
+                for v in order:
+                    lines.append(f"| {LABEL[v]} | {cells(all_rows[v])} |")
+                    # where the training seed moves the driving: each run's own row
+                    for run, ts in (zip(runs[v], args.train_seeds) if multi else ()):
+                        rows = _run_rows(res, run, sp, args.seeds)[1]
+                        if rows:
+                            lines.append(f"| · training seed {ts} | {cells(rows)} |")
     if getattr(args, "notes", None) and os.path.isfile(args.notes):
         with open(args.notes) as f:
             lines += ["", f.read()]

@@ -69,6 +69,20 @@ def test_several_training_seeds_pool_over_runs(ab, tmp_path):
     ccdp = _table_row(md, "w/o CCDP (ccdp (seeds 3 only); ccdp-s1 (not run))")
     assert ccdp[1] == "50.0 ± 0.0" and ccdp[2] == "50.0 / –"
     assert "Ordering by DS here: VLDrive (full) > w/o CCDP" in md
+    assert "| · training seed 1 |" not in md                 # no by_scenario in these rows
+
+
+def test_scenario_table_has_each_training_runs_row(ab, tmp_path):
+    args = _args(ab, tmp_path, ("train_seeds", [0, 1]), ("variants", ["full"]))
+    def row(ds, hw):
+        r = _row(ds)
+        r["model"]["by_scenario"] = {"highway": {"ds": hw}}
+        return r
+    res = {"eval": {"full": {"tiny": {"3": row(80.0, 90.0), "4": row(90.0, 70.0)}},
+                    "full-s1": {"tiny": {"3": row(60.0, 10.0)}}}}
+    md = ab.report(args, res)
+    assert "| VLDrive (full) | 56.7 |" in md                  # over all three runs' routes
+    assert "| · training seed 0 | 80.0 |" in md and "| · training seed 1 | 10.0 |" in md
 
 
 def test_one_training_seed_is_the_table_over_suite_seeds(ab, tmp_path):
