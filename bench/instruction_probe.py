@@ -13,6 +13,13 @@ predictions move with the instruction (mean / max of the last waypoint's displac
 
     .venv/bin/python bench/instruction_probe.py --checkpoint .cache/model/out2 \\
         --data .cache/model/data [--routes 6] [--val-only] [--out bench/results/probe-NAME]
+
+A second table is the roundabout's first branch, where exit 1 leaves the ring: on every
+roundabout route, the frames from 15 m before to 3 m after the point where the same seed's
+exit-1 route parts from the exit-2 route (``sim.scenarios``), with the last planned waypoint's
+lateral position (model frame, right +; the ring curves left, exit 1 leaves to the right) of
+the expert and of the model under each instruction. A model that reads "second exit" there
+plans like the expert of an exit-2 route; one that does not, like exit 1's.
 """
 from __future__ import annotations
 
@@ -67,6 +74,27 @@ def drive(model, tok, feats: torch.Tensor, instruction: str, n: int) -> np.ndarr
     return np.stack(out)
 
 
+def first_branch_s(route_name: str) -> float | None:
+    """s (m) along the route where the same seed's exit-1 and exit-2 routes part (> 0.5 m
+    apart): the first branch of the ring. None for a route that is not a roundabout's."""
+    from sim.scenarios import make_scenario
+    scen, _, seed = route_name.partition("/seed")
+    if not scen.startswith("roundabout-exit-") or not seed.isdigit():
+        return None
+    a = make_scenario("roundabout-exit-1", int(seed)).route
+    b = make_scenario("roundabout-exit-2", int(seed)).route
+    s = np.arange(0.0, min(a.length, b.length), 0.25)
+    apart = np.linalg.norm(a.points_at(s) - b.points_at(s), axis=-1) > 0.5
+    return float(s[int(np.argmax(apart))]) if apart.any() else None
+
+
+def route_s(data: str, route_name: str, n: int) -> np.ndarray:
+    """(n,) each recorded frame's progress along its route (m), from measurements_all.json."""
+    with open(os.path.join(data, route_name, "measurements_all.json")) as f:
+        ms = json.load(f)
+    return np.array([float(m["s"]) for m in ms[:n]])
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -110,7 +138,19 @@ def main(argv=None) -> int:
                 true_k = list(scen).index(true_s)
                 disp = [np.linalg.norm(preds[s][:, -1] - preds[true_s][:, -1], axis=-1)
                         for s in scen if s != true_s]
+                branch = {}
+                if fam == "roundabout":
+                    sb = first_branch_s(name)
+                    rs = route_s(args.data, name, n)
+                    at = valid & (rs >= sb - 15.0) & (rs <= sb + 3.0) if sb is not None else \
+                        np.zeros(n, bool)
+                    if at.any():
+                        branch = {"s_branch": sb, "frames": int(at.sum()),
+                                  "expert_lat": float(target[at, -1, 0].mean()),
+                                  "model_lat": {s: float(pr[at, -1, 0].mean())
+                                                for s, pr in preds.items()}}
                 rows.append({"route": name, "frames": n, "manoeuvre_frames": int(man.sum()),
+                             "branch": branch,
                              "l1": {s: float(v[valid].mean()) for s, v in l1.items()},
                              "l1_manoeuvre": {s: float(v[man].mean()) if man.any() else None
                                               for s, v in l1.items()},
@@ -150,6 +190,24 @@ def main(argv=None) -> int:
         lines.append(f"| {true_s} | {len(rows)} | {' · '.join(cells)} | "
                      f"{np.mean(tb):.2f} | {np.mean([r['disp_mean'] for r in rows]):.2f} / "
                      f"{np.max([r['disp_max'] for r in rows]):.2f} |")
+    br = {t: [r["branch"] for r in rows if r.get("branch")] for t, rows in res.items()
+          if t.startswith("roundabout")}
+    if any(br.values()):
+        scen = FAMILIES["roundabout"]
+        lines += ["\n## The roundabout's first branch (exit 1 leaves the ring)\n",
+                  "Frames from 15 m before to 3 m after the branch; the last planned waypoint's "
+                  "lateral position (m, right +), mean over the frames and routes.\n",
+                  "| route's exit | routes (frames) | expert | " +
+                  " | ".join(f"model told {s.split('-', 1)[1]}" for s in scen) + " |",
+                  "|---|---:|---:|" + "---:|" * len(scen)]
+        for t, bs in br.items():
+            if not bs:
+                continue
+            cells = [f"{np.mean([b['model_lat'][s] for b in bs]):+.2f}" for s in scen]
+            cells = [f"**{c}**" if s == t else c for c, s in zip(cells, scen)]
+            lines.append(f"| {t} | {len(bs)} ({sum(b['frames'] for b in bs)}) | "
+                         f"{np.mean([b['expert_lat'] for b in bs]):+.2f} | " +
+                         " | ".join(cells) + " |")
     text = "\n".join(lines) + "\n"
     print(text)
     if args.out:
