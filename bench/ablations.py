@@ -138,7 +138,7 @@ def report(args, res: dict) -> str:
             f"seeds of each run's mean over suite seeds {', '.join(map(str, args.seeds))}; each "
             f"run's own mean in the next column" if multi else
             f"suite seeds {', '.join(map(str, args.seeds))} (mean ± std over seeds")
-    lines = ["# Ablations in closed loop (paper Table 3)\n",
+    lines = [f"# {getattr(args, 'title', None) or 'Ablations in closed loop (paper Table 3)'}\n",
              f"Produced by `python bench/ablations.py {shlex.join(res.get('argv', sys.argv[1:]))}` on "
              f"{platform.machine()}, {os.cpu_count()} cores, {time.strftime('%Y-%m-%d')}: the "
              f"LM stage (recipe `{args.recipe}`{f', {args.steps} steps' if args.steps else ''}"
@@ -264,6 +264,8 @@ def main(argv=None) -> int:
     p.add_argument("--out", default=os.path.join(ROOT, "bench", "results", "ablations"))
     p.add_argument("--report-only", action="store_true",
                    help="rewrite the report from the work directory's results; run nothing")
+    p.add_argument("--title", default=None,
+                   help="the report's heading (default: the paper's Table 3)")
     p.add_argument("--notes", default=None,
                    help="a markdown file appended to the report (a reading of it)")
     args = p.parse_args(argv)

@@ -27,7 +27,7 @@ def _args(ab, tmp_path, *extra):
                             steps=None, train_args="", train_threads=0, jobs=2,
                             jobs_while_training=1, variants=["full", "ccdp"], splits=["tiny"],
                             seeds=[3, 4], out=str(tmp_path / "out"), report_only=True,
-                            notes=None, train_seeds=[0])
+                            notes=None, train_seeds=[0], title=None)
     for k, v in extra:
         setattr(ns, k, v)
     return ns
