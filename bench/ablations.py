@@ -132,7 +132,9 @@ def seed_note(c: dict) -> str:
 
 
 def report(args, res: dict) -> str:
-    full_cmd = " ".join(train_cmd(args, "full")[1:]).replace(f"--out {args.work}/full ", "")
+    first = run_name("full", args.train_seeds[0])
+    full_cmd = " ".join(train_cmd(args, first)[1:]).replace(
+        f"--out {os.path.join(args.work, first)} ", "")
     multi = len(args.train_seeds) > 1
     over = (f"training seeds {', '.join(map(str, args.train_seeds))} (mean ± std over training "
             f"seeds of each run's mean over suite seeds {', '.join(map(str, args.seeds))}; each "

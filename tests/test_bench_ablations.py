@@ -85,6 +85,13 @@ def test_scenario_table_has_each_training_runs_row(ab, tmp_path):
     assert "| · training seed 0 | 80.0 |" in md and "| · training seed 1 | 10.0 |" in md
 
 
+def test_the_header_names_the_training_seed_of_a_single_run(ab, tmp_path):
+    args = _args(ab, tmp_path, ("train_seeds", [1]))
+    md = ab.report(args, {"eval": {"full-s1": {"tiny": {"3": _row(70.0)}}}})
+    assert "--seed 1 " in md and "--seed 0 " not in md and "--out" not in md.split("\n")[2]
+    assert _table_row(md, "VLDrive (full) (full-s1 (seeds 3 only))")[1] == "70.0 ± 0.0"
+
+
 def test_one_training_seed_is_the_table_over_suite_seeds(ab, tmp_path):
     args = _args(ab, tmp_path)
     res = {"eval": {"full": {"tiny": {"3": _row(80.0), "4": _row(90.0)}}}}
