@@ -3,22 +3,17 @@ of each run's mean over the suite seeds, every run's own mean is shown, and a si
 seed keeps the old table (its runs in WORK/VARIANT, reused as they are)."""
 from __future__ import annotations
 
-import importlib.util
 import os
 import statistics
 
 import pytest
 
-ROOT = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..")
+from bench_helpers import load_bench
 
 
 @pytest.fixture(scope="module")
 def ab():
-    spec = importlib.util.spec_from_file_location(
-        "ablations", os.path.join(ROOT, "bench", "ablations.py"))
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return load_bench("ablations")
 
 
 def _args(ab, tmp_path, *extra):

@@ -1,25 +1,13 @@
 """bench/instruction_probe.py's first branch of the roundabout: where the same seed's exit-1 and
 exit-2 routes part, on the ring, before exit 1's exit lane ends."""
-import importlib.util
-import os
-
 import numpy as np
 
+from bench_helpers import load_bench
 from sim.scenarios import make_scenario
-
-ROOT = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..")
-
-
-def _probe():
-    spec = importlib.util.spec_from_file_location(
-        "instruction_probe", os.path.join(ROOT, "bench", "instruction_probe.py"))
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
 
 
 def test_first_branch_is_where_exit_1_leaves_the_ring():
-    ip = _probe()
+    ip = load_bench("instruction_probe")
     for seed in (0, 7):
         s = ip.first_branch_s(f"roundabout-exit-3/seed{seed:05d}")
         assert s == ip.first_branch_s(f"roundabout-exit-1/seed{seed:05d}")

@@ -2,7 +2,6 @@
 server: every rpc, the camera mapping and refusal, stale / missing images, the plan's frame
 conversion, route → instruction (wire/navigation.py), auth, metrics, and a FakeLoop run
 (carla-driver-interface's CARLA-free runtime) driving the shipped model >= 200 steps."""
-import importlib.util
 import io
 import json
 import math
@@ -20,6 +19,7 @@ from service.grpc_server import build_server
 from wire import navigation
 from wire.egodriver import common_pb2, egodriver_pb2 as eg, egodriver_pb2_grpc, sensorsim_pb2
 
+from bench_helpers import load_bench
 from service_helpers import make_engine
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -364,10 +364,7 @@ def test_fakeloop_drives_the_shipped_model_200_steps():
     the offsets in bench/results/egodriver_fakeloop.md)."""
     if not os.path.isfile(os.path.join(ROOT, "checkpoints", "vldrive-mini", "config.json")):
         pytest.skip("no shipped model (make model)")
-    spec = importlib.util.spec_from_file_location(
-        "egodriver_fakeloop", os.path.join(ROOT, "bench", "egodriver_fakeloop.py"))
-    bench = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(bench)
+    bench = load_bench("egodriver_fakeloop")
     t0 = time.monotonic()
     r = bench.run(200, scale=1)
     print(f"FakeLoop 200 steps: {time.monotonic() - t0:.1f} s; final lateral "
