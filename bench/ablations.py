@@ -127,10 +127,6 @@ def _pooled(per_run: list[list[float | None]]) -> str:
     return _ms([statistics.mean(xs) for xs in per_run])
 
 
-def seed_note(c: dict) -> str:
-    return f" (training seed {c['seed']})"
-
-
 def report(args, res: dict) -> str:
     first = run_name("full", args.train_seeds[0])
     full_cmd = " ".join(train_cmd(args, first)[1:]).replace(
@@ -159,8 +155,9 @@ def report(args, res: dict) -> str:
                 continue
             with open(tj) as f:
                 c = json.load(f)["config"]
+            which = f" (training seed {c['seed']})" if multi else ""
             if os.path.normpath(c["out"]) != os.path.normpath(os.path.join(args.work, run)):
-                lines.append(f"{LABEL[v]}{seed_note(c) if multi else ''}: "
+                lines.append(f"{LABEL[v]}{which}: "
                              f"the run `{c['out']}` (copied in; its recorded "
                              f"configuration: {c['steps']} steps, init `{c['init']}`, "
                              f"ablate `{c['ablate'] or 'none'}`, instruction weight "
@@ -192,8 +189,7 @@ def report(args, res: dict) -> str:
                      for run, got, _ in per if len(got) != len(args.seeds)]
             done = f" ({'; '.join(short)})" if short else ""
             ds = [[r["model"]["ds"] for r in rs] for _, _, rs in per]
-            means[f"{v}/{sp}"] = statistics.mean(
-                statistics.mean(xs) for xs in ds if xs) if any(ds) else float("nan")
+            means[f"{v}/{sp}"] = statistics.mean(statistics.mean(xs) for xs in ds if xs)
             each = " / ".join(f"{statistics.mean(xs):.1f}" if xs else "–" for xs in ds)
             lines.append(
                 f"| {LABEL[v]}{done} | {_pooled(ds)} |" + (f" {each} |" if multi else "") +
