@@ -475,12 +475,17 @@ def test_deadline_exceeded_drops_step():
         sid = open_session(c)
         other = open_session(c)
         encode = eng.model.encode
+        started = threading.Event()
 
         def slow_encode(*a, **k):
+            started.set()
             time.sleep(0.5)
             return encode(*a, **k)
         eng.model.encode = slow_encode                # an instance attribute, removed below
         th, res = _step_in_flight(c, eng, other)
+        # "busy" is set when the step is queued; wait until the worker has taken that batch,
+        # else this step can still join it (the flake CI saw: batch_size 2, 200)
+        assert started.wait(10.0)
         r = c.post(f"/v1/sessions/{sid}/steps", json=json_step(0, deadline_ms=50))
         th.join()
         del eng.model.encode
