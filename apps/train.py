@@ -98,6 +98,12 @@ class TrainConfig:
     # "intersection-.*=2" gives intersections back the share of the clips they had before the
     # roundabout and racetrack routes were added
     sample_weights: str = ""
+    # LM stage: the share of the eligible clips (a junction route's first instruction, ending
+    # before the route parts from a sibling) given a sibling's instruction and the expert's
+    # plan for it from the same state instead (apps.data.counterfactual; needs the dataset's
+    # counterfactual.json files: `vldrive collect --relabel`). 0: off, the draws of a run
+    # without it
+    counterfactual: float = 0.0
     workers: int = 2                   # frame-store decoding processes
     threads: int = 0                   # torch threads (0: every core)
 
@@ -124,6 +130,8 @@ class TrainConfig:
             re.compile(self.routes)
         except re.error as e:
             raise ValueError(f"routes: not a regular expression ({e}): {self.routes!r}") from None
+        if not 0.0 <= self.counterfactual <= 1.0:
+            raise ValueError(f"counterfactual: must be in [0, 1], got {self.counterfactual}")
         if not 0.0 <= self.wait_keep <= 1.0:
             raise ValueError(f"wait_keep: must be in [0, 1], got {self.wait_keep}")
         for name in ("lane_weight", "heading_scale", "end_pos_weight", "instruction_weight"):
@@ -337,7 +345,10 @@ def _clip_batch(specs, store, feats_of, tok, K: int, still_drop: float = 0.0, rn
         f = feats_of(s)                                                  # (t, N, C)
         feats.append(torch.cat([f.new_zeros((pad,) + f.shape[1:]), f]))
         r = store.routes[s.route_no]
-        w, v = np.asarray(r.waypoints[s.frames]), np.asarray(r.waypoint_valid[s.frames])
+        if s.targets is not None:            # a counterfactual clip: a sibling's labels
+            w, v = np.asarray(s.targets), np.ones(s.targets.shape[:2], bool)
+        else:
+            w, v = np.asarray(r.waypoints[s.frames]), np.asarray(r.waypoint_valid[s.frames])
         wps.append(np.concatenate([np.zeros((pad, K, 2), np.float32), w]))
         ok = v.all(axis=1)
         if still_drop > 0 and rng is not None:
@@ -345,8 +356,9 @@ def _clip_batch(specs, store, feats_of, tok, K: int, still_drop: float = 0.0, rn
                                             wait_keep, rng)
         wvalid.append(np.concatenate([np.zeros(pad, bool), ok]))
         fvalid.append(np.arange(T) >= pad)
-        iid.append(np.concatenate([np.full(pad, -1, np.int64),
-                                   np.asarray(r.instruction_id[s.frames], np.int64)]))
+        ids = np.asarray(r.instruction_id[s.frames], np.int64) if s.instruction_id is None \
+            else np.full(len(s.frames), s.instruction_id, np.int64)
+        iid.append(np.concatenate([np.full(pad, -1, np.int64), ids]))
         lm.append(np.concatenate([np.zeros(pad, bool), s.lm]))
         e = np.zeros(T, np.int64)
         e[-1] = int(s.end_label)
@@ -499,10 +511,20 @@ def train(c: TrainConfig, progress: bool = True, stop_at: int | None = None) -> 
         # w/o DDIA is served its window's sequence run again each step: its clips hold at
         # most the window's LM frames, so no trained frame sees one the server has evicted
         max_lm = cfg.frame_window if cfg.lm.attention == "causal" else 0
+        cf = None
+        if c.counterfactual > 0:
+            from .data.counterfactual import read_counterfactual
+            cf = read_counterfactual(c.data, store.route_no)
+            if not any(e["route_no"] in cf for e in tr_e):
+                raise ValueError("counterfactual: no training route has counterfactual labels "
+                                 f"(run `vldrive collect --out {c.data} --relabel`)")
+            print(f"[train] counterfactual: {sum(e['route_no'] in cf for e in tr_e)} training "
+                  f"entries with sibling labels, p={c.counterfactual:g}", flush=True)
         sampler = ClipSampler(tr_e, notices, c.clip_frames, cfg.lm_frame_stride, c.p_end,
                               cfg.mefa.memory_frames,
                               route_weight=None if mix is None else (lambda i: mix[i]),
-                              max_lm_frames=max_lm)
+                              max_lm_frames=max_lm, counterfactual=cf,
+                              p_counterfactual=c.counterfactual)
         if mix is not None:
             mix_share = _mix_share([e["route_no"] for e in tr_e], sampler.p_unweighted,
                                    sampler.p, mix)

@@ -66,7 +66,7 @@ from wire import instructions as instruction_set  # noqa: E402  (torch-free)
 __all__ = [
     "SCENARIOS", "GROUPS", "expand", "Route", "NavEvent", "MisleadWindow", "Scenario",
     "make_scenario", "make_env", "SIM_HZ", "POLICY_HZ", "DT", "EXTENDABLE", "DEFAULT_ROUTE_M",
-    "HIGHWAY_LANE_M",
+    "HIGHWAY_LANE_M", "Sibling", "siblings",
 ]
 
 HIGHWAY_LANE_M = 4.0  # highway-v0's lane width (StraightLane.DEFAULT_WIDTH): lane k at y = 4k
@@ -442,6 +442,26 @@ def _ev(rng, s: float, kind: str, target_s: float | None = None,
 # --- builders --------------------------------------------------------------------------------
 
 _INTERSECTION_DEST = {"left": "o1", "straight": "o2", "right": "o3"}
+_INTERSECTION_EXIT_M = 40.0       # the exit road a route ends with
+
+
+def _intersection_route(net, s0: float, direction: str) -> tuple[Route, float, float]:
+    """The route from ``s0`` on the south approach through the junction ``direction`` and
+    40 m along its exit road → (route, s of the junction entry, s of the exit)."""
+    start_lane = net.get_lane(("o0", "ir0", 0))
+    path = net.shortest_path("ir0", _INTERSECTION_DEST[direction])    # ['ir0', 'il<k>', 'o<k>']
+    turn = net.get_lane((path[0], path[1], 0))
+    exit_lane = net.get_lane((path[1], path[2], 0))
+    pieces = [lane_points(start_lane, s0), lane_points(turn),
+              lane_points(exit_lane, 0, _INTERSECTION_EXIT_M)]
+    s_junction = start_lane.length - s0
+    return Route(_chain(pieces)), s_junction, s_junction + turn.length
+
+
+def _intersection_target(kind: str, s_junction: float, s_exit: float) -> float:
+    """Where an intersection instruction's "[x] meters" counts to: the junction, or for
+    "keep straight" the end of the route."""
+    return s_exit + _INTERSECTION_EXIT_M if kind == "keep_straight" else s_junction
 
 
 def _build_intersection(direction: str, seed: int, rng) -> Scenario:
@@ -454,31 +474,21 @@ def _build_intersection(direction: str, seed: int, rng) -> Scenario:
     ego = env.vehicle
     net = env.road.network
     ego.speed = 0.0
-    start_lane = net.get_lane(("o0", "ir0", 0))
-    s0 = float(start_lane.local_coordinates(ego.position)[0])
-    path = net.shortest_path("ir0", dest)            # ['ir0', 'il<k>', 'o<k>']
-    turn = net.get_lane((path[0], path[1], 0))
-    exit_lane = net.get_lane((path[1], path[2], 0))
-    exit_len = 40.0
-    pieces = [lane_points(start_lane, s0), lane_points(turn), lane_points(exit_lane, 0, exit_len)]
-    route = Route(_chain(pieces))
-    s_junction = start_lane.length - s0                # route position of the junction entry
-    s_exit = s_junction + turn.length                  # … and of the exit
+    s0 = float(net.get_lane(("o0", "ir0", 0)).local_coordinates(ego.position)[0])
+    route, s_junction, s_exit = _intersection_route(net, s0, direction)
     events = []
     if direction == "straight":
         kind = _pick_kind(rng, "intersection_straight", "keep_straight")
-        target = s_junction if kind == "intersection_straight" else s_exit + exit_len
     else:
         kind = _pick_kind(rng, f"intersection_{direction}", f"turn_{direction}")
-        target = s_junction
-    events.append(_ev(rng, 0.0, kind, target))
+    events.append(_ev(rng, 0.0, kind, _intersection_target(kind, s_junction, s_exit)))
     follow, mislead = _after_exit(rng, route, s_exit, approach_end=s_junction - 8.0)
     events.append(follow)
     notices = [(float(rng.uniform(0.2, 0.5) * route.length), int(rng.choice([53, 52])))]
     return Scenario(name=f"intersection-{direction}", group="intersection", seed=seed, env=env,
                     route=route, events=events, notices=notices, misleading=mislead,
                     cruise_speed=7.0, info={"s_junction": s_junction, "s_exit": s_exit,
-                                            "destination": dest,
+                                            "destination": dest, "s_start": s0,
                                             "zones": [(s_junction, s_exit)]})
 
 
@@ -591,24 +601,20 @@ def _build_racetrack(seed: int, rng, length: float | None = None) -> Scenario:
 
 _ROUNDABOUT_EXITS = {1: "exs", 2: "nxs", 3: "wxs"}
 _ROUNDABOUT_ROADS = {"exs": "exr", "nxs": "nxr", "wxs": "wxr"}
+_ROUNDABOUT_APPROACH = ("ser", "ses", 0)
+_ROUNDABOUT_START_M = 100.0       # where the ego is placed on the approach lane
 
 
-def _build_roundabout(exit_no: int, seed: int, rng) -> Scenario:
-    env = make_env("roundabout-v0", {})
-    _reset(env, seed)
-    net = env.road.network
-    approach = ("ser", "ses", 0)
-    _place_ego(env, approach, 100.0, 0.0)            # 27.5 m before the entry
-    _clear_near(env, 15.0)
-    for v in env.road.vehicles:                      # 16 m/s on a 24 m ring is 10 m/s² sideways
-        if v is not env.vehicle:
-            v.target_speed = float(rng.uniform(7.0, 9.5))
-            v.speed = min(float(v.speed), v.target_speed)
+def _roundabout_route(net, exit_no: int) -> tuple[Route, float, float, float]:
+    """The route from the ego's start on the south approach round the outer ring to exit
+    ``exit_no`` and 40 m along its road → (route, s of the ring's start, s of the exit's end,
+    the exit's sine lane length)."""
+    approach = _ROUNDABOUT_APPROACH
     dest = _ROUNDABOUT_EXITS[exit_no]
     path = net.shortest_path("ser", dest)            # ser, ses, se, ex, …, <x>xs
-    pieces = [lane_points(net.get_lane(approach), 100.0)]
+    pieces = [lane_points(net.get_lane(approach), _ROUNDABOUT_START_M)]
     ring_start = None
-    s_acc = net.get_lane(approach).length - 100.0
+    s_acc = net.get_lane(approach).length - _ROUNDABOUT_START_M
     for a, b in zip(path[:-1], path[1:]):
         if (a, b) == approach[:2]:
             continue
@@ -620,14 +626,25 @@ def _build_roundabout(exit_no: int, seed: int, rng) -> Scenario:
         pieces.append(lane_points(ln))
         s_acc += ln.length
     exit_sine = net.get_lane((path[-2], path[-1], 0))
-    s_exit = s_acc                                    # end of the exit's sine lane
     road = net.get_lane((dest, _ROUNDABOUT_ROADS[dest], 0))
     pieces.append(lane_points(road, 0.0, 40.0))
     route = Route(_chain(pieces), smooth=2.0)
     # the chained pieces lose a few metres at the joints: rescale the landmarks
     scale = route.length / (s_acc + 40.0)
-    s_exit *= scale
-    ring_start = (ring_start or 0.0) * scale
+    return route, (ring_start or 0.0) * scale, s_acc * scale, exit_sine.length
+
+
+def _build_roundabout(exit_no: int, seed: int, rng) -> Scenario:
+    env = make_env("roundabout-v0", {})
+    _reset(env, seed)
+    net = env.road.network
+    _place_ego(env, _ROUNDABOUT_APPROACH, _ROUNDABOUT_START_M, 0.0)   # 27.5 m before the entry
+    _clear_near(env, 15.0)
+    for v in env.road.vehicles:                      # 16 m/s on a 24 m ring is 10 m/s² sideways
+        if v is not env.vehicle:
+            v.target_speed = float(rng.uniform(7.0, 9.5))
+            v.speed = min(float(v.speed), v.target_speed)
+    route, ring_start, s_exit, exit_lane_m = _roundabout_route(net, exit_no)
     events = [_ev(rng, 0.0, f"roundabout_exit_{exit_no}")]
     follow, mislead = _after_exit(rng, route, s_exit, approach_end=ring_start - 10.0)
     events.append(follow)
@@ -635,8 +652,72 @@ def _build_roundabout(exit_no: int, seed: int, rng) -> Scenario:
     return Scenario(name=f"roundabout-exit-{exit_no}", group="roundabout", seed=seed, env=env,
                     route=route, events=events, notices=notices, misleading=mislead,
                     cruise_speed=6.5, info={"s_ring": ring_start, "s_exit": s_exit,
-                                            "exit": exit_no, "exit_lane": exit_sine.length,
+                                            "exit": exit_no, "exit_lane": exit_lane_m,
                                             "zones": [(ring_start - 3.0, ring_start + 12.0)]})
+
+
+
+# --- siblings: the other routes of a junction, in the same environment -------------------------
+
+@dataclass
+class Sibling:
+    """Another route the ego could take from ``sc``'s start in ``sc``'s own environment (a
+    junction's other turn, a roundabout's other exits), for counterfactual labels: the same
+    state, told otherwise. ``route`` equals ``sc.route`` up to ``s_branch`` (metres) and then
+    parts from it; ``event`` is the navigator's first instruction for it, phrased as
+    ``sc``'s (the same paraphrase, "[x] meters" where ``sc``'s has it). A route cut by
+    ``route_m`` has its siblings cut at the same length."""
+    name: str
+    route: Route
+    zones: list
+    event: NavEvent
+    s_branch: float
+
+
+BRANCH_TOL_M = 0.05               # two routes have parted once their points are this far apart
+
+
+def _branch(a: Route, b: Route) -> float:
+    n = min(len(a.points), len(b.points))
+    d = np.linalg.norm(a.points[:n] - b.points[:n], axis=1)
+    apart = np.flatnonzero(d > BRANCH_TOL_M)
+    return float(a.s[apart[0] - 1]) if len(apart) else float(a.s[n - 1])
+
+
+def siblings(sc: Scenario) -> list[Sibling]:
+    """The sibling routes of a junction scenario (intersection-*, roundabout-exit-*), built on
+    ``sc.env``'s road network; [] for the highway and the racetrack."""
+    if sc.group not in ("intersection", "roundabout"):
+        return []
+    net = sc.env.road.network
+    first = sc.events[0]
+    out = []
+    for name in GROUPS[sc.group]:
+        if name == sc.name:
+            continue
+        if sc.group == "intersection":
+            d = name.rsplit("-", 1)[1]
+            route, s_junction, s_exit = _intersection_route(net, sc.info["s_start"], d)
+            if first.kind.startswith("intersection_"):
+                kind = f"intersection_{d}"
+            else:                                     # "turn left" / "keep straight" phrasing
+                kind = "keep_straight" if d == "straight" else f"turn_{d}"
+            target = _intersection_target(kind, s_junction, s_exit)
+            zones = [(s_junction, s_exit)]
+        else:
+            k = int(name.rsplit("-", 1)[1])
+            route, ring_start, _, _ = _roundabout_route(net, k)
+            kind, target = f"roundabout_exit_{k}", None
+            zones = [(ring_start - 3.0, ring_start + 12.0)]
+        cut = sc.info.get("cut_m")
+        if cut is not None and cut < route.length:
+            route = route.truncated(cut)
+        dist = first.distance and len(instruction_set.ids_for(kind)) > 1
+        ev = NavEvent(s=first.s, kind=kind, distance=dist, target_s=target if dist else None,
+                      paraphrase=first.paraphrase)
+        out.append(Sibling(name, route, zones, ev, _branch(sc.route, route)))
+    return out
+
 
 
 _BUILDERS: dict[str, Callable[[int, Any], Scenario]] = {
@@ -678,4 +759,5 @@ def make_scenario(name: str, seed: int = 0, route_m: float | None = None) -> Sce
         sc = _BUILDERS[name](int(seed), rng)
     if route_m is not None and route_m < sc.route.length:
         sc.route = sc.route.truncated(float(route_m))
+        sc.info["cut_m"] = float(route_m)
     return sc

@@ -18,6 +18,7 @@ Clips of one batch are left-padded to a common length (``frame_valid`` False).
 """
 from __future__ import annotations
 
+import dataclasses
 import os
 from dataclasses import dataclass
 
@@ -38,6 +39,10 @@ class ClipSpec:
     end_label: bool             # the clip ends where the instruction is complete
     lm: np.ndarray | None = None       # (T,) bool: the frames in the LM sequence (as served)
     warm: int = 0               # leading memory-only frames (before the clip's instruction)
+    # a counterfactual clip (apps.data.counterfactual): a sibling route's waypoint targets
+    # (T, K, 2) and instruction id replace the route's own; None: the frame store's
+    targets: np.ndarray | None = None
+    instruction_id: int | None = None
 
 
 def load_entries(root: str, store: FrameStore, skip_bad_cases: bool = True) -> list[dict]:
@@ -56,13 +61,19 @@ def load_entries(root: str, store: FrameStore, skip_bad_cases: bool = True) -> l
 class ClipSampler:
     def __init__(self, entries: list[dict], notices: dict[str, list[tuple[int, str]]],
                  max_frames: int = 80, stride: int = 2, p_end: float = 0.25,
-                 memory_frames: int = 0, route_weight=None, max_lm_frames: int = 0):
+                 memory_frames: int = 0, route_weight=None, max_lm_frames: int = 0,
+                 counterfactual: dict[int, list[dict]] | None = None,
+                 p_counterfactual: float = 0.0):
         """``route_weight(route_no) -> float`` multiplies each entry's sampling weight (a
         training mix: e.g. intersections ×2); None: every route alike. ``max_lm_frames`` > 0
         cuts a clip from the front to its last that many LM frames (the frames before become
         memory-only warm-up, as the server's memory bank still holds them): a model with plain
         causal attention (w/o DDIA) is served its window's sequence run again each step, so a
-        clip longer than the window would train contexts it is never served."""
+        clip longer than the window would train contexts it is never served.
+        ``counterfactual`` ({route_no: [alternative]}, ``read_counterfactual``): a clip of a
+        route's first instruction that ends on a frame an alternative labels is, with
+        probability ``p_counterfactual``, given one such alternative's (at random) text,
+        instruction id and targets."""
         if not entries:
             raise ValueError("no navigation entries to sample clips from")
         self.entries = entries
@@ -70,6 +81,8 @@ class ClipSampler:
         self.max_frames, self.stride, self.p_end = int(max_frames), int(stride), float(p_end)
         self.memory_frames = int(memory_frames)
         self.max_lm_frames = int(max_lm_frames)
+        self.counterfactual = counterfactual or {}
+        self.p_counterfactual = float(p_counterfactual)
         n = np.array([e["end_frame"] - e["start_frame"] + 1 for e in entries], np.float64)
         # longer instructions give more distinct clips, but a short turn instruction matters as
         # much as a long "follow the road": weight by length, capped at one full clip
@@ -107,9 +120,28 @@ class ClipSampler:
         e = self.entries[int(rng.choice(len(self.entries), p=self.p))]
         s, t = int(e["start_frame"]), int(e["end_frame"])
         if rng.uniform() < self.p_end:
-            return self.clip(e, t, True)
-        last = int(rng.integers(s, t + 1))
-        return self.clip(e, last, last == t)
+            spec = self.clip(e, t, True)
+        else:
+            last = int(rng.integers(s, t + 1))
+            spec = self.clip(e, last, last == t)
+        if self.p_counterfactual > 0:
+            spec = self.swap(e, spec, rng)
+        return spec
+
+    def swap(self, entry: dict, spec: ClipSpec, rng: np.random.Generator) -> ClipSpec:
+        """``spec``, or with probability p_counterfactual its counterfactual twin (a draw only
+        where some alternative labels every frame of it)."""
+        alts = self.counterfactual.get(entry["route_no"], [])
+        if int(entry["start_frame"]) != 0 or not alts:
+            return spec                 # the alternatives replace the route's first instruction
+        last = int(spec.frames[-1])
+        cands = [a for a in alts if last < len(a["waypoints"])]
+        if not cands or rng.uniform() >= self.p_counterfactual:
+            return spec
+        a = cands[int(rng.integers(len(cands)))]
+        return dataclasses.replace(spec, instruction=str(a["instruction"]),
+                                   targets=a["waypoints"][spec.frames],
+                                   instruction_id=int(a["instruction_id"]), end_label=False)
 
     def fixed(self, n: int, seed: int = 0) -> list[ClipSpec]:
         """A deterministic set of clips (validation)."""

@@ -5,6 +5,7 @@ data and ours.
     vldrive collect --out DIR [--scenarios all] [--routes N] [--seed S]
                     [--preset NAME | --checkpoint DIR] [--noise P] [--notices/--no-notices]
                     [--workers K] [--route-m M] [--max-steps N] [--quality 90]
+    vldrive collect --out DIR --relabel [--workers K]     (counterfactual labels only)
 
 Routes: for every scenario (names or groups, ``sim.scenarios.expand``) and k in range(N), route
 seed S + k, written to ``<scenario>/seed<NNNNN>`` (5 digits) under DIR. The camera sizes are the
@@ -36,6 +37,9 @@ the state after the route's last tick is not a frame):
   ``waypoints`` and the command point;
 * ``<route>/collect_entries.json`` — the route's own index / navigation / notice entries and
   its result (RC, IS, DS, reason, collisions): the source of the three top-level files;
+* ``<route>/counterfactual.json`` — junction routes only: the expert's plan for each sibling
+  route (the junction's other turns / exits) from the same state, frame by frame until the
+  routes part, with that route's instruction (``apps.data.counterfactual``);
 * ``dataset_index.txt`` — ``<route_dir> <n_frames>`` per route;
 * ``navigation_instruction_list.txt`` — one JSON per navigation instruction the navigator gave:
   route_path, town_id (the scenario name), weather_id 0, start_frame (the tick it was given;
@@ -258,31 +262,44 @@ class _PolicyDriver:
 def collect_route(root: str, scenario: str, seed: int, sensor_spec: dict | None = None,
                   noise: float = 0.0, notices: bool = True, route_m: float | None = None,
                   max_steps: int | None = None, quality: int = 90,
-                  policy: dict | None = None) -> dict:
+                  policy: dict | None = None, labels_only: bool = False) -> dict:
     """Drive one route with the expert and write it under ``root/<scenario>/seed<NNNNN>``
     (replacing an earlier copy). ``policy`` ({"url", "transport", "takeover_m",
     "takeover_rad"}): a model behind that server drives instead, the expert taking over while
-    the car is off its route (DAgger; see the module docstring). → a summary dict of the route
-    (no wall-clock fields but ``wall_s``)."""
+    the car is off its route (DAgger; see the module docstring). ``labels_only``: replay an
+    already collected route without rendering, check that it reproduces the recorded
+    measurements, and write only its counterfactual labels (``apps.data.counterfactual``).
+    → a summary dict of the route (no wall-clock fields but ``wall_s``)."""
     import numpy as np
     from PIL import Image
 
     from sim.drive import VehicleSim
     from sim.scenarios import SCENARIOS
 
+    from .counterfactual import FILE as CF_FILE, Alternatives
+
     t0 = time.perf_counter()
     rel = route_path(scenario, seed)
     final = os.path.join(root, rel)
     parent = os.path.dirname(final)
-    os.makedirs(parent, exist_ok=True)
-    tmp = os.path.join(parent, f".{os.path.basename(final)}.tmp{os.getpid()}")
-    if os.path.exists(tmp):
-        shutil.rmtree(tmp)
-    os.makedirs(os.path.join(tmp, "rgb_full"))
-    os.makedirs(os.path.join(tmp, "lidar"))
+    if labels_only:
+        if policy is not None:
+            raise ValueError("labels_only: a DAgger route cannot be replayed without its model")
+        recorded_path = os.path.join(final, "measurements_all.json")
+        if not os.path.isfile(recorded_path):
+            raise FileNotFoundError(f"{rel}: no measurements_all.json to replay")
+        tmp = None
+    else:
+        os.makedirs(parent, exist_ok=True)
+        tmp = os.path.join(parent, f".{os.path.basename(final)}.tmp{os.getpid()}")
+        if os.path.exists(tmp):
+            shutil.rmtree(tmp)
+        os.makedirs(os.path.join(tmp, "rgb_full"))
+        os.makedirs(os.path.join(tmp, "lidar"))
 
     sim = VehicleSim(scenario, int(seed), sensor_spec, notices=bool(notices), route_m=route_m,
                      lane_relative=True)
+    alts = Alternatives(sim)
     rng = np.random.default_rng([int(seed), SCENARIOS.index(scenario), 0xDA27])
     p_start = float(noise) / NOISE_MAX
     left, offset, tscale = 0, 0.0, 1.0
@@ -297,7 +314,7 @@ def collect_route(root: str, scenario: str, seed: int, sensor_spec: dict | None 
                 sim.stop("max_steps")
                 break
             f = sim.step_index
-            fr = sim.frame()
+            fr = None if labels_only else sim.frame()     # rendering changes no state
             instruction, notice = sim.pending_text()
             iid = sim.instruction_id
             ego = sim.ego
@@ -310,6 +327,7 @@ def collect_route(root: str, scenario: str, seed: int, sensor_spec: dict | None 
             wp = np.array(ea.waypoints, dtype=np.float64)
             cmd = route.point_at(float(ea.s) + COMMAND_AHEAD_M)
             lane_off, lane_dh = _lane_pose(route, ego.position, heading, s, np)
+            alts.observe(sim, float(ea.s))
 
             # DART-style perturbation
             near_end = s >= route.length - NOISE_END_M
@@ -340,11 +358,12 @@ def collect_route(root: str, scenario: str, seed: int, sensor_spec: dict | None 
                 steer = float(np.clip(es + offset, -1.0, 1.0))
                 throttle = 0.0 if eb else float(np.clip(et * tscale, 0.0, 1.0))
 
-            _rgb_full(fr.cameras, Image, np).save(
-                os.path.join(tmp, "rgb_full", f"{f:04d}.jpg"), format="JPEG",
-                quality=int(quality))
-            pts = np.asarray(fr.lidar, dtype=np.float32).reshape(-1, 4)
-            np.save(os.path.join(tmp, "lidar", f"{f:04d}.npy"), pts.astype(np.float16))
+            if not labels_only:
+                _rgb_full(fr.cameras, Image, np).save(
+                    os.path.join(tmp, "rgb_full", f"{f:04d}.jpg"), format="JPEG",
+                    quality=int(quality))
+                pts = np.asarray(fr.lidar, dtype=np.float32).reshape(-1, 4)
+                np.save(os.path.join(tmp, "lidar", f"{f:04d}.npy"), pts.astype(np.float16))
             meas.append({
                 "gps_x": x, "gps_y": y, "theta": heading, "speed": speed,
                 "x_command": _r(cmd[0]), "y_command": _r(cmd[1]),
@@ -363,13 +382,37 @@ def collect_route(root: str, scenario: str, seed: int, sensor_spec: dict | None 
                                     "instruction_args": nargs, "instruction": notice})
             sim.apply(steer, throttle, brake, waypoints=wp)
     except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
+        if tmp is not None:
+            shutil.rmtree(tmp, ignore_errors=True)
         raise
     finally:
         if driver is not None:
             driver.close()
 
     n = len(meas)
+    cf = alts.record(rel, scenario, _match_args) if alts else None
+    cf_info = {"alternatives": len(cf["alternatives"]) if cf else 0,
+               "counterfactual_frames": sum(len(a["waypoints"]) for a in cf["alternatives"])
+               if cf else 0}
+    if labels_only:
+        with open(recorded_path, encoding="utf-8") as fh:
+            recorded = json.load(fh)
+        replayed = json.loads(json.dumps(meas, separators=(",", ":")))
+        if replayed != recorded:
+            bad = next((i for i, (a, b) in enumerate(zip(replayed, recorded)) if a != b),
+                       min(len(replayed), len(recorded)))
+            raise ValueError(f"{rel}: the replay does not reproduce the recorded measurements "
+                             f"(first difference at frame {bad}: collected with other code or "
+                             "settings); collect the route again")
+        if cf is not None:
+            _write_atomic(os.path.join(final, CF_FILE), json.dumps(cf, separators=(",", ":")))
+        elif os.path.exists(os.path.join(final, CF_FILE)):
+            os.remove(os.path.join(final, CF_FILE))
+        return {"route": rel, "scenario": scenario, "seed": int(seed), "frames": n, **cf_info,
+                "wall_s": round(time.perf_counter() - t0, 3)}
+    if cf is not None:
+        with open(os.path.join(tmp, CF_FILE), "w", encoding="utf-8") as fh:
+            json.dump(cf, fh, separators=(",", ":"))
     res = sim.result()
     collided = res.collisions > 0
     nav = [e for e in sim.spoken if e["kind"] == "navigation" and e["step"] < n]
@@ -420,7 +463,7 @@ def collect_route(root: str, scenario: str, seed: int, sensor_spec: dict | None 
     return {"route": rel, "scenario": scenario, "seed": int(seed), "frames": n,
             "entries": len(entries), "bad_entries": sum(e["bad_case"] for e in entries),
             "notices": len(notice_list), "perturbed_frames": n_perturbed,
-            "policy_frames": n_policy, "takeovers": takeovers, **result,
+            "policy_frames": n_policy, "takeovers": takeovers, **result, **cf_info,
             "bytes": _dir_bytes(final) if n > 0 else 0,
             "wall_s": round(time.perf_counter() - t0, 3)}
 
@@ -647,6 +690,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--max-steps", type=int, default=None, help="end a route after N ticks")
     p.add_argument("--quality", type=int, default=90, help="JPEG quality (default 90)")
     p.add_argument("--quiet", action="store_true", help="no progress bar or summary")
+    p.add_argument("--relabel", action="store_true",
+                   help="collect nothing: replay every junction route already under --out "
+                        "(no rendering; checked against its measurements) and write its "
+                        "counterfactual labels (apps.data.counterfactual)")
     pol = p.add_mutually_exclusive_group()
     pol.add_argument("--policy-checkpoint", default=None,
                      help="DAgger: this checkpoint drives (served in this process), the expert "
@@ -663,6 +710,17 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def run(args) -> int:
     from sim.scenarios import expand
+    if args.relabel:
+        from .counterfactual import relabel
+        _check(os.path.isdir(args.out), f"--out: {args.out} is not a directory")
+        _check(args.workers >= 1, f"--workers: must be >= 1, got {args.workers}")
+        r = relabel(args.out, workers=args.workers, progress=not args.quiet)
+        if not args.quiet:
+            print(f"[collect] relabelled {r['routes']} junction routes: {r['labelled_routes']} "
+                  f"with counterfactual labels, {r['labelled_frames']} labelled frames "
+                  f"({len(r['skipped_policy_routes'])} DAgger routes skipped), "
+                  f"{r['wall_s']:.1f} s -> {args.out}", file=sys.stderr, flush=True)
+        return 0
     try:
         names = expand(args.scenarios)
     except ValueError as e:
