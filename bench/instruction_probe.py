@@ -20,6 +20,10 @@ exit-1 route parts from the exit-2 route (``sim.scenarios``), with the last plan
 lateral position (model frame, right +; the ring curves left, exit 1 leaves to the right) of
 the expert and of the model under each instruction. A model that reads "second exit" there
 plans like the expert of an exit-2 route; one that does not, like exit 1's.
+
+A third table (where the dataset has ``counterfactual.json``, ``vldrive collect --relabel``)
+compares the model told a sibling's instruction with the expert's plan for that sibling from
+the same state, on the last frames before the routes part.
 """
 from __future__ import annotations
 
@@ -88,6 +92,36 @@ def first_branch_s(route_name: str) -> float | None:
     return float(s[int(np.argmax(apart))]) if apart.any() else None
 
 
+DECISION_FRAMES = 20     # the counterfactual table's frames: the last ones before the branch
+
+
+def counterfactual_l1(preds: dict, target: np.ndarray, valid: np.ndarray, alts: list[dict],
+                      true_s: str, last: int = DECISION_FRAMES) -> dict:
+    """Against the counterfactual labels (apps.data.counterfactual: the expert's plan for a
+    sibling route from the same state), on the last ``last`` labelled frames (the decision,
+    just before the routes part): for each sibling s, the waypoint L1 of the model told s
+    against that plan (``model``), of the route's own expert plan against it (``own_expert``:
+    what a model that ignores the instruction scores), and of the model told the route's own
+    instruction against its own expert (``model_own``). {sibling: {...}}, siblings the probe
+    has no wording for left out."""
+    out = {}
+    for a in alts:
+        s = a["scenario"]
+        if s not in preds:
+            continue
+        w = np.asarray(a["waypoints"], dtype=np.float32)
+        m = min(len(w), len(target))
+        d = np.arange(max(0, m - last), m)
+        d = d[valid[d]]
+        if not len(d):
+            continue
+        out[s] = {"frames": int(len(d)),
+                  "model": float(np.abs(preds[s][d] - w[d]).mean()),
+                  "own_expert": float(np.abs(target[d] - w[d]).mean()),
+                  "model_own": float(np.abs(preds[true_s][d] - target[d]).mean())}
+    return out
+
+
 def route_s(data: str, route_name: str, n: int) -> np.ndarray:
     """(n,) each recorded frame's progress along its route (m), from measurements_all.json."""
     with open(os.path.join(data, route_name, "measurements_all.json")) as f:
@@ -149,8 +183,14 @@ def main(argv=None) -> int:
                                   "expert_lat": float(target[at, -1, 0].mean()),
                                   "model_lat": {s: float(pr[at, -1, 0].mean())
                                                 for s, pr in preds.items()}}
+                cf_path = os.path.join(args.data, name, "counterfactual.json")
+                cf = {}
+                if os.path.isfile(cf_path):
+                    with open(cf_path) as f:
+                        cf = counterfactual_l1(preds, target, valid,
+                                               json.load(f)["alternatives"], true_s)
                 rows.append({"route": name, "frames": n, "manoeuvre_frames": int(man.sum()),
-                             "branch": branch,
+                             "branch": branch, "counterfactual": cf,
                              "l1": {s: float(v[valid].mean()) for s, v in l1.items()},
                              "l1_manoeuvre": {s: float(v[man].mean()) if man.any() else None
                                               for s, v in l1.items()},
@@ -208,6 +248,29 @@ def main(argv=None) -> int:
             lines.append(f"| {t} | {len(bs)} ({sum(b['frames'] for b in bs)}) | "
                          f"{np.mean([b['expert_lat'] for b in bs]):+.2f} | " +
                          " | ".join(cells) + " |")
+    pairs = [(t, s) for t, rows in res.items() for s in FAMILIES[
+        "roundabout" if t.startswith("roundabout") else "intersection"]
+        if any(s in r.get("counterfactual", {}) for r in rows)]
+    if pairs:
+        lines += ["\n## Told another way, against the expert's plan for it (counterfactual "
+                  "labels)\n",
+                  f"The last {DECISION_FRAMES} frames before the route parts from the sibling "
+                  "it is told to take (`counterfactual.json`, the expert's plan for that route "
+                  "from the same state): waypoint L1 (m) of the model told the sibling against "
+                  "that plan, of the route's own expert plan against it (a model that ignores "
+                  "the instruction scores about this), and of the model told the route's own "
+                  "instruction against its own expert. Ratio: model / own expert (below 1: the "
+                  "instruction moves the plan the right way).\n",
+                  "| route | told | routes (frames) | model vs that plan | own expert vs that "
+                  "plan | ratio | model told its own |", "|---|---|---:|---:|---:|---:|---:|"]
+        for t, s in pairs:
+            cs = [r["counterfactual"][s] for r in res[t] if s in r.get("counterfactual", {})]
+            fr = sum(c["frames"] for c in cs)
+            wm = lambda k: sum(c[k] * c["frames"] for c in cs) / fr   # noqa: E731
+            lines.append(f"| {t} | {s.split('-', 1)[1]} | {len(cs)} ({fr}) | "
+                         f"{wm('model'):.2f} | {wm('own_expert'):.2f} | "
+                         f"{wm('model') / max(wm('own_expert'), 1e-9):.2f} | "
+                         f"{wm('model_own'):.2f} |")
     text = "\n".join(lines) + "\n"
     print(text)
     if args.out:

@@ -18,3 +18,24 @@ def test_first_branch_is_where_exit_1_leaves_the_ring():
         gap = lambda x: float(np.linalg.norm(one.route.point_at(x) - three.route.point_at(x)))
         assert gap(s - 1.0) <= 0.5 < gap(s + 5.0)
     assert ip.first_branch_s("intersection-left/seed00001") is None
+
+
+def test_counterfactual_l1_scores_the_decision_frames_against_the_siblings_plan():
+    ip = load_bench("instruction_probe")
+    n, K = 40, 5
+    target = np.zeros((n, K, 2), np.float32)                  # the route's own plan
+    sib = np.zeros((30, K, 2), np.float32)
+    sib[:, :, 0] = -4.0                                       # the sibling's plan: 4 m left
+    valid = np.ones(n, bool)
+    valid[29] = False                                         # a frame without full targets
+    preds = {"roundabout-exit-1": target + 0.5,              # told its own: 0.5 off (x and y)
+             "roundabout-exit-2": sib[[0]].repeat(n, 0) + np.array([1.0, 0.0], np.float32)}
+    alts = [{"scenario": "roundabout-exit-2", "waypoints": sib.tolist()},
+            {"scenario": "roundabout-exit-9", "waypoints": sib.tolist()}]   # no wording: out
+    out = ip.counterfactual_l1(preds, target, valid, alts, "roundabout-exit-1", last=20)
+    assert list(out) == ["roundabout-exit-2"]
+    c = out["roundabout-exit-2"]
+    assert c["frames"] == 19                                  # frames 10…29 less the invalid one
+    assert abs(c["model"] - 0.5) < 1e-6                       # 1 m off in x, 0 in y
+    assert abs(c["own_expert"] - 2.0) < 1e-6                  # 4 m in x, 0 in y
+    assert abs(c["model_own"] - 0.5) < 1e-6
