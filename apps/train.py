@@ -518,8 +518,9 @@ def train(c: TrainConfig, progress: bool = True, stop_at: int | None = None) -> 
             if not any(e["route_no"] in cf for e in tr_e):
                 raise ValueError("counterfactual: no training route has counterfactual labels "
                                  f"(run `vldrive collect --out {c.data} --relabel`)")
-            print(f"[train] counterfactual: {sum(e['route_no'] in cf for e in tr_e)} training "
-                  f"entries with sibling labels, p={c.counterfactual:g}", flush=True)
+            n_cf = sum(e["route_no"] in cf and int(e["start_frame"]) == 0 for e in tr_e)
+            print(f"[train] counterfactual: {n_cf} training routes' first instructions have "
+                  f"sibling labels, p={c.counterfactual:g}", flush=True)
         sampler = ClipSampler(tr_e, notices, c.clip_frames, cfg.lm_frame_stride, c.p_end,
                               cfg.mefa.memory_frames,
                               route_weight=None if mix is None else (lambda i: mix[i]),
