@@ -104,6 +104,11 @@ class TrainConfig:
     # counterfactual.json files: `vldrive collect --relabel`). 0: off, the draws of a run
     # without it
     counterfactual: float = 0.0
+    # LM stage, with counterfactual: this share of the clips is drawn to end in a decision
+    # window instead (the last 20 frames before a junction route parts from a sibling), half
+    # of them (p = counterfactual) then swapped: in uniform draws those frames are ~2 % of the
+    # clips, and the L1 there is what tells "leave at exit 1" from "stay on the ring"
+    counterfactual_decisions: float = 0.0
     workers: int = 2                   # frame-store decoding processes
     threads: int = 0                   # torch threads (0: every core)
 
@@ -130,8 +135,11 @@ class TrainConfig:
             re.compile(self.routes)
         except re.error as e:
             raise ValueError(f"routes: not a regular expression ({e}): {self.routes!r}") from None
-        if not 0.0 <= self.counterfactual <= 1.0:
-            raise ValueError(f"counterfactual: must be in [0, 1], got {self.counterfactual}")
+        for name in ("counterfactual", "counterfactual_decisions"):
+            if not 0.0 <= float(getattr(self, name)) <= 1.0:
+                raise ValueError(f"{name}: must be in [0, 1], got {getattr(self, name)}")
+        if self.counterfactual_decisions > 0 and self.counterfactual <= 0:
+            raise ValueError("counterfactual_decisions: needs counterfactual > 0")
         if not 0.0 <= self.wait_keep <= 1.0:
             raise ValueError(f"wait_keep: must be in [0, 1], got {self.wait_keep}")
         for name in ("lane_weight", "heading_scale", "end_pos_weight", "instruction_weight"):
@@ -525,7 +533,8 @@ def train(c: TrainConfig, progress: bool = True, stop_at: int | None = None) -> 
                               cfg.mefa.memory_frames,
                               route_weight=None if mix is None else (lambda i: mix[i]),
                               max_lm_frames=max_lm, counterfactual=cf,
-                              p_counterfactual=c.counterfactual)
+                              p_counterfactual=c.counterfactual,
+                              p_decision=c.counterfactual_decisions)
         if mix is not None:
             mix_share = _mix_share([e["route_no"] for e in tr_e], sampler.p_unweighted,
                                    sampler.p, mix)

@@ -251,11 +251,33 @@ def test_training_with_counterfactual_labels(root, tmp_path):  # noqa: F811
         train(tc(data, tmp_path / "none", counterfactual=1.0, **kw), progress=False)
     with pytest.raises(ValueError, match=r"counterfactual: must be in \[0, 1\], got 1.5"):
         train(tc(data, tmp_path / "bad", counterfactual=1.5, **kw), progress=False)
+    with pytest.raises(ValueError, match=r"counterfactual_decisions: needs counterfactual > 0"):
+        train(tc(data, tmp_path / "bad2", counterfactual_decisions=0.2, **kw), progress=False)
     _write_cf(data, "routes/a", 30, text="Turn right.")
     _write_cf(data, "routes/b", 30, text="Turn right.")
     plain = train(tc(data, tmp_path / "p", **kw), progress=False)
-    on = train(tc(data, tmp_path / "on", counterfactual=1.0, **kw), progress=False)
+    on = train(tc(data, tmp_path / "on", counterfactual=1.0, counterfactual_decisions=0.5, **kw),
+               progress=False)
     hp = json.loads((tmp_path / "p" / "history.json").read_text())["train"]
     ho = json.loads((tmp_path / "on" / "history.json").read_text())["train"]
     assert plain["out"] != on["out"]
     assert [r["loss"] for r in hp] != [r["loss"] for r in ho]       # other targets trained
+
+
+def test_decision_windows_are_drawn_at_their_share_and_swapped_as_any_clip():
+    entries = [_entry(0, 0, 99, "Turn left."), _entry(0, 100, 130, "Follow the road."),
+               _entry(1, 0, 50, "Go straight.")]
+    alts = _alts(n=40)
+    s = ClipSampler(entries, {}, 20, 2, 0.25, counterfactual=alts, p_counterfactual=0.5,
+                    p_decision=0.3, decision_frames=10)
+    rng = np.random.default_rng(3)
+    got = [s.sample(rng) for _ in range(3000)]
+    window = [c for c in got if c.route_no == 0 and 30 <= c.frames[-1] < 40]
+    # uniform draws put ~10/100 of route 0's first entry there: the windows add 0.3 of all
+    assert 0.3 < len(window) / len(got) < 0.45
+    assert 0.4 < np.mean([c.targets is not None for c in window]) < 0.6
+    for c in window:
+        if c.targets is not None:
+            np.testing.assert_array_equal(c.targets, alts[0][0]["waypoints"][c.frames])
+    with pytest.raises(ValueError, match="p_decision: no entry has counterfactual labels"):
+        ClipSampler(entries, {}, 20, 2, 0.25, p_decision=0.3)

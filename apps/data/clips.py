@@ -63,7 +63,8 @@ class ClipSampler:
                  max_frames: int = 80, stride: int = 2, p_end: float = 0.25,
                  memory_frames: int = 0, route_weight=None, max_lm_frames: int = 0,
                  counterfactual: dict[int, list[dict]] | None = None,
-                 p_counterfactual: float = 0.0):
+                 p_counterfactual: float = 0.0, p_decision: float = 0.0,
+                 decision_frames: int = 20):
         """``route_weight(route_no) -> float`` multiplies each entry's sampling weight (a
         training mix: e.g. intersections ×2); None: every route alike. ``max_lm_frames`` > 0
         cuts a clip from the front to its last that many LM frames (the frames before become
@@ -73,7 +74,11 @@ class ClipSampler:
         ``counterfactual`` ({route_no: [alternative]}, ``read_counterfactual``): a clip of a
         route's first instruction that ends on a frame an alternative labels is, with
         probability ``p_counterfactual``, given one such alternative's (at random) text,
-        instruction id and targets."""
+        instruction id and targets. ``p_decision``: that share of the clips is instead drawn
+        to end in a decision window — the last ``decision_frames`` labelled frames of a
+        (route, alternative) pair at random, just before the routes part, where the plans for
+        the instructions differ — and is then swapped as any other clip (so about
+        ``p_counterfactual`` of them carry a sibling's labels, the rest the route's own)."""
         if not entries:
             raise ValueError("no navigation entries to sample clips from")
         self.entries = entries
@@ -83,6 +88,16 @@ class ClipSampler:
         self.max_lm_frames = int(max_lm_frames)
         self.counterfactual = counterfactual or {}
         self.p_counterfactual = float(p_counterfactual)
+        self.p_decision = float(p_decision)
+        self.decision_frames = int(decision_frames)
+        # (entry, number of labelled frames) per (route, alternative): the decision windows
+        self._decisions = [(e, len(a["waypoints"])) for e in entries
+                           if int(e["start_frame"]) == 0
+                           for a in self.counterfactual.get(e["route_no"], [])
+                           if 0 < len(a["waypoints"]) <= int(e["end_frame"]) + 1]
+        if self.p_decision > 0 and not self._decisions:
+            raise ValueError("p_decision: no entry has counterfactual labels to draw a "
+                             "decision window from")
         n = np.array([e["end_frame"] - e["start_frame"] + 1 for e in entries], np.float64)
         # longer instructions give more distinct clips, but a short turn instruction matters as
         # much as a long "follow the road": weight by length, capped at one full clip
@@ -117,6 +132,10 @@ class ClipSampler:
                         lm, warm)
 
     def sample(self, rng: np.random.Generator) -> ClipSpec:
+        if self.p_decision > 0 and rng.uniform() < self.p_decision:
+            e, n = self._decisions[int(rng.integers(len(self._decisions)))]
+            last = int(rng.integers(max(0, n - self.decision_frames), n))
+            return self.swap(e, self.clip(e, last, last == int(e["end_frame"])), rng)
         e = self.entries[int(rng.choice(len(self.entries), p=self.p))]
         s, t = int(e["start_frame"]), int(e["end_frame"])
         if rng.uniform() < self.p_end:
