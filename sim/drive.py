@@ -379,15 +379,18 @@ class VehicleSim:
         self.expert._i = old._i                       # the speed loop goes on as it was
         self._expert_lane = lane
 
+    def others(self) -> list:
+        """Every other road user and object: what the expert plans around."""
+        return [v for v in self.env.road.vehicles if v is not self.ego] + \
+            list(self.env.road.objects)
+
     def expert_action(self) -> tuple[float, float, bool]:
         """The reference driver's (steer, throttle, brake) for the current state; its planned
         waypoints (model frame) are in ``self.last_expert.waypoints``. With ``lane_relative``
         its route is first moved to the lane the car occupies (``self.expert.route``)."""
         if self.lane_relative:
             self._retarget_expert()
-        others = [v for v in self.env.road.vehicles if v is not self.ego] + \
-            list(self.env.road.objects)
-        self.last_expert = self.expert.act(self.ego, others)
+        self.last_expert = self.expert.act(self.ego, self.others())
         a = self.last_expert
         return a.steer, a.throttle, a.brake
 

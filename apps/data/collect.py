@@ -99,7 +99,7 @@ import shutil
 import sys
 import time
 
-__all__ = ["collect", "collect_route", "rebuild_lists", "resolve_sensor_spec", "route_path",
+__all__ = ["collect", "collect_route", "run_tasks", "rebuild_lists", "resolve_sensor_spec", "route_path",
            "add_arguments", "run", "DEFAULT_PRESET"]
 
 DEFAULT_PRESET = "vldrive-mini"
@@ -411,8 +411,7 @@ def collect_route(root: str, scenario: str, seed: int, sensor_spec: dict | None 
         return {"route": rel, "scenario": scenario, "seed": int(seed), "frames": n, **cf_info,
                 "wall_s": round(time.perf_counter() - t0, 3)}
     if cf is not None:
-        with open(os.path.join(tmp, CF_FILE), "w", encoding="utf-8") as fh:
-            json.dump(cf, fh, separators=(",", ":"))
+        _write_atomic(os.path.join(tmp, CF_FILE), json.dumps(cf, separators=(",", ":")))
     res = sim.result()
     collided = res.collisions > 0
     nav = [e for e in sim.spoken if e["kind"] == "navigation" and e["step"] < n]
@@ -475,6 +474,20 @@ def _camera_sizes(spec: dict | None) -> dict:
 
 def _collect_task(task: dict) -> dict:
     return collect_route(**task)
+
+
+def run_tasks(tasks: list[dict], workers: int, done) -> None:
+    """collect_route(**task) for every task, in this process (workers <= 1) or in that many
+    spawned ones; ``done(result)`` as each finishes (in completion order)."""
+    k = min(int(workers), len(tasks))
+    if k <= 1:
+        for t in tasks:
+            done(collect_route(**t))
+        return
+    import multiprocessing as mp
+    with mp.get_context("spawn").Pool(k) as pool:
+        for r in pool.imap_unordered(_collect_task, tasks):
+            done(r)
 
 
 # --- top-level files -----------------------------------------------------------------------------
@@ -622,15 +635,7 @@ def collect(out: str, scenarios, routes: int = 1, seed: int = 0, sensor_spec: di
             bar.update(1)
 
     try:
-        k = min(int(workers), len(tasks))
-        if k <= 1:
-            for t in tasks:
-                done(collect_route(**t))
-        else:
-            import multiprocessing as mp
-            with mp.get_context("spawn").Pool(k) as pool:
-                for r in pool.imap_unordered(_collect_task, tasks):
-                    done(r)
+        run_tasks(tasks, workers, done)
     finally:
         if bar is not None:
             bar.close()

@@ -69,8 +69,7 @@ class Alternatives:
         (the driving expert's projection; the same on a sibling before its branch)."""
         if not any(self.open):
             return
-        others = [v for v in sim.env.road.vehicles if v is not sim.ego] + \
-            list(sim.env.road.objects)
+        others = sim.others()
         for i, (sb, ex) in enumerate(zip(self.sibs, self.experts)):
             if not self.open[i] or s > sb.s_branch:
                 self.open[i] = False        # passed the branch: that way is gone for good
@@ -146,17 +145,14 @@ def relabel(root: str, workers: int = 1, progress: bool = True) -> dict:
         from tqdm import tqdm
         bar = tqdm(total=len(tasks), unit="route", file=sys.stderr, desc="relabel",
                    dynamic_ncols=True)
+
+    def done(r: dict) -> None:
+        results.append(r)
+        if bar is not None:
+            bar.update(1)
+
     try:
-        if workers <= 1 or len(tasks) <= 1:
-            for t in tasks:
-                results.append(co.collect_route(**t))
-                bar is not None and bar.update(1)
-        else:
-            import multiprocessing as mp
-            with mp.get_context("spawn").Pool(min(workers, len(tasks))) as pool:
-                for r in pool.imap_unordered(co._collect_task, tasks):
-                    results.append(r)
-                    bar is not None and bar.update(1)
+        co.run_tasks(tasks, workers, done)
     finally:
         if bar is not None:
             bar.close()
