@@ -109,6 +109,13 @@ class TrainConfig:
     # of them (p = counterfactual) then swapped: in uniform draws those frames are ~2 % of the
     # clips, and the L1 there is what tells "leave at exit 1" from "stay on the ring"
     counterfactual_decisions: float = 0.0
+    # LM stage: weight each LM frame's waypoint L1 by 1 + decision_weight · d, d (m) how far
+    # apart the plans for the route's instructions lie at that frame (the counterfactual labels:
+    # apps.data.counterfactual.divergence; 0 off the junction routes and far from the branch).
+    # Uniform draws already cover those frames (~11 % of them have d > 0.5 m), but their L1 gap
+    # between leaving and staying is a small share of the batch's loss; 2 puts ~36 % of the
+    # weight there. The loss is normalised by the weights, so its scale stays an L1's
+    decision_weight: float = 0.0
     workers: int = 2                   # frame-store decoding processes
     threads: int = 0                   # torch threads (0: every core)
 
@@ -142,7 +149,8 @@ class TrainConfig:
             raise ValueError("counterfactual_decisions: needs counterfactual > 0")
         if not 0.0 <= self.wait_keep <= 1.0:
             raise ValueError(f"wait_keep: must be in [0, 1], got {self.wait_keep}")
-        for name in ("lane_weight", "heading_scale", "end_pos_weight", "instruction_weight"):
+        for name in ("lane_weight", "heading_scale", "end_pos_weight", "instruction_weight",
+                     "decision_weight"):
             if float(getattr(self, name)) < 0:
                 raise ValueError(f"{name}: must be >= 0, got {getattr(self, name)}")
         return self
@@ -341,13 +349,18 @@ def dropped_still_frames(speed, frames, waypoints, still_drop: float, keep_waiti
 
 
 def _clip_batch(specs, store, feats_of, tok, K: int, still_drop: float = 0.0, rng=None,
-                prepend_bos: bool = False, keep_waiting: bool = False, wait_keep: float = 1.0):
-    """ClipSpecs → model inputs, left-padded to the longest clip."""
+                prepend_bos: bool = False, keep_waiting: bool = False, wait_keep: float = 1.0,
+                divergence: dict | None = None, decision_weight: float = 0.0):
+    """ClipSpecs → model inputs, left-padded to the longest clip. ``divergence`` ({route_no:
+    (n,)}, apps.data.counterfactual.divergence) with ``decision_weight`` > 0 gives each frame's
+    waypoint loss the weight 1 + decision_weight · d ("frame_weight"; None: all alike)."""
     import numpy as np
     import torch
     T = max(len(s.frames) for s in specs)
     B = len(specs)
     feats, wps, wvalid, fvalid, lm, end, texts, iid = [], [], [], [], [], [], [], []
+    weigh = bool(divergence) and decision_weight > 0
+    fw = []
     for s in specs:
         pad = T - len(s.frames)
         f = feats_of(s)                                                  # (t, N, C)
@@ -368,6 +381,10 @@ def _clip_batch(specs, store, feats_of, tok, K: int, still_drop: float = 0.0, rn
             else np.full(len(s.frames), s.instruction_id, np.int64)
         iid.append(np.concatenate([np.full(pad, -1, np.int64), ids]))
         lm.append(np.concatenate([np.zeros(pad, bool), s.lm]))
+        if weigh:
+            d = divergence.get(s.route_no)
+            d = np.zeros(len(s.frames), np.float32) if d is None else d[s.frames]
+            fw.append(np.concatenate([np.ones(pad, np.float32), 1.0 + decision_weight * d]))
         e = np.zeros(T, np.int64)
         e[-1] = int(s.end_label)
         end.append(e)
@@ -380,7 +397,8 @@ def _clip_batch(specs, store, feats_of, tok, K: int, still_drop: float = 0.0, rn
             "frame_valid": torch.from_numpy(np.stack(fvalid)),
             "lm_frames": torch.from_numpy(np.stack(lm)),
             "end_labels": torch.from_numpy(np.stack(end)), "texts": texts, "B": B,
-            "instruction_id": torch.from_numpy(np.stack(iid))}
+            "instruction_id": torch.from_numpy(np.stack(iid)),
+            "frame_weight": torch.from_numpy(np.stack(fw).astype(np.float32)) if weigh else None}
 
 
 # --- the loop --------------------------------------------------------------------------------
@@ -519,16 +537,20 @@ def train(c: TrainConfig, progress: bool = True, stop_at: int | None = None) -> 
         # w/o DDIA is served its window's sequence run again each step: its clips hold at
         # most the window's LM frames, so no trained frame sees one the server has evicted
         max_lm = cfg.frame_window if cfg.lm.attention == "causal" else 0
-        cf = None
-        if c.counterfactual > 0:
-            from .data.counterfactual import read_counterfactual
+        cf, div = None, None
+        if c.counterfactual > 0 or c.decision_weight > 0:
+            from .data.counterfactual import divergence, read_counterfactual
             cf = read_counterfactual(c.data, store.route_no)
             if not any(e["route_no"] in cf for e in tr_e):
-                raise ValueError("counterfactual: no training route has counterfactual labels "
+                name = "counterfactual" if c.counterfactual > 0 else "decision_weight"
+                raise ValueError(f"{name}: no training route has counterfactual labels "
                                  f"(run `vldrive collect --out {c.data} --relabel`)")
+            if c.decision_weight > 0:
+                div = divergence(cf, store)
             n_cf = sum(e["route_no"] in cf and int(e["start_frame"]) == 0 for e in tr_e)
             print(f"[train] counterfactual: {n_cf} training routes' first instructions have "
-                  f"sibling labels, p={c.counterfactual:g}", flush=True)
+                  f"sibling labels, p={c.counterfactual:g}, decision weight "
+                  f"{c.decision_weight:g}", flush=True)
         sampler = ClipSampler(tr_e, notices, c.clip_frames, cfg.lm_frame_stride, c.p_end,
                               cfg.mefa.memory_frames,
                               route_weight=None if mix is None else (lambda i: mix[i]),
@@ -567,13 +589,15 @@ def train(c: TrainConfig, progress: bool = True, stop_at: int | None = None) -> 
 
         def clip_loss(specs, sample=None, drop_rng=None):
             b = _clip_batch(specs, store, feats_of, tok, K, c.still_drop, drop_rng,
-                            cfg.lm.prepend_bos, c.keep_waiting, c.wait_keep)
+                            cfg.lm.prepend_bos, c.keep_waiting, c.wait_keep,
+                            divergence=div, decision_weight=c.decision_weight)
             with torch.autocast(**amp):
                 out = model.forward_clip(b["feats"], b["texts"], lm_frames=b["lm_frames"],
                                          frame_valid=b["frame_valid"], sample=sample,
                                          lm_only=True, fused=True)
             terms = vldrive_loss(out, b["waypoints"], b["end_labels"], cfg,
-                                 frame_valid=b["frame_valid"] & b["target_valid"])
+                                 frame_valid=b["frame_valid"] & b["target_valid"],
+                                 frame_weight=b["frame_weight"])
             b["instr_correct"] = None
             if head is not None:
                 # the instruction in force, at every LM frame that has one

@@ -253,6 +253,11 @@ def test_training_with_counterfactual_labels(root, tmp_path):  # noqa: F811
         train(tc(data, tmp_path / "bad", counterfactual=1.5, **kw), progress=False)
     with pytest.raises(ValueError, match=r"counterfactual_decisions: needs counterfactual > 0"):
         train(tc(data, tmp_path / "bad2", counterfactual_decisions=0.2, **kw), progress=False)
+    with pytest.raises(ValueError, match="decision_weight: no training route has counterfactual "
+                                         "labels"):
+        train(tc(data, tmp_path / "none2", decision_weight=2.0, **kw), progress=False)
+    with pytest.raises(ValueError, match=r"decision_weight: must be >= 0, got -1"):
+        train(tc(data, tmp_path / "bad3", decision_weight=-1.0, **kw), progress=False)
     _write_cf(data, "routes/a", 30, text="Turn right.")
     _write_cf(data, "routes/b", 30, text="Turn right.")
     plain = train(tc(data, tmp_path / "p", **kw), progress=False)
@@ -262,6 +267,11 @@ def test_training_with_counterfactual_labels(root, tmp_path):  # noqa: F811
     ho = json.loads((tmp_path / "on" / "history.json").read_text())["train"]
     assert plain["out"] != on["out"]
     assert [r["loss"] for r in hp] != [r["loss"] for r in ho]       # other targets trained
+    # the decision weight alone: the same draws and targets, other weights on the frames
+    train(tc(data, tmp_path / "dw", decision_weight=4.0, **kw), progress=False)
+    hw = json.loads((tmp_path / "dw" / "history.json").read_text())["train"]
+    assert [r["waypoint"] for r in hw] != [r["waypoint"] for r in hp]
+    assert [r["end"] for r in hw][0] == [r["end"] for r in hp][0]   # the first step: same clips
 
 
 def test_decision_windows_are_drawn_at_their_share_and_swapped_as_any_clip():
@@ -281,3 +291,68 @@ def test_decision_windows_are_drawn_at_their_share_and_swapped_as_any_clip():
             np.testing.assert_array_equal(c.targets, alts[0][0]["waypoints"][c.frames])
     with pytest.raises(ValueError, match="p_decision: no entry has counterfactual labels"):
         ClipSampler(entries, {}, 20, 2, 0.25, p_decision=0.3)
+
+
+def test_divergence_is_the_widest_gap_between_the_plans_that_label_a_frame(root, cfg, tmp_path):  # noqa: F811
+    from apps.data.counterfactual import divergence
+    from apps.data.frames import build_frame_store
+    data = tmp_path / "data"
+    shutil.copytree(root, data)
+    store = build_frame_store(str(data), cfg, progress=False)
+    rb = store.route_no["routes/b"]
+    r = store.routes[rb]
+    own = np.asarray(r.waypoints, np.float32)
+    K = own.shape[1]
+    # two alternatives: one equal to the route's plan but 1 m to the left from frame 5 on (8
+    # frames labelled), one 3 m to the right on its 4 frames
+    a1 = own[:8].copy()
+    a1[5:, :, 1] += 1.0
+    a2 = own[:4].copy()
+    a2[:, :, 1] -= 3.0
+    d = {"route_path": "routes/b", "scenario": "test", "alternatives": [
+        {"scenario": "l", "instruction": "Turn left.", "instruction_id": 1,
+         "instruction_args": [], "s_branch": 1.0, "waypoints": a1.tolist()},
+        {"scenario": "r", "instruction": "Turn right.", "instruction_id": 2,
+         "instruction_args": [], "s_branch": 1.0, "waypoints": a2.tolist()}]}
+    (data / "routes/b" / FILE).write_text(json.dumps(d))
+    cf = read_counterfactual(str(data), store.route_no)
+    dv = divergence(cf, store)
+    assert list(dv) == [rb] and dv[rb].shape == (r.n,)
+    ok = np.asarray(r.waypoint_valid).all(axis=1)
+    # |Δy| averaged over K waypoints and x / y: 3 m on y alone is 1.5 m of the loss's L1
+    want = np.zeros(r.n, np.float32)
+    want[:4] = 1.5                                  # a2 against own and a1 alike
+    want[5:8] = np.where(ok[5:8], 0.5, 0.0)         # own vs a1 only where own is valid
+    np.testing.assert_allclose(dv[rb], want, atol=1e-5)
+    assert K == cfg.heads.num_waypoints
+
+
+def test_clip_batch_weights_each_frame_by_its_divergence(root, cfg):  # noqa: F811
+    import torch
+
+    from apps.data.frames import build_frame_store
+    from apps.train import _clip_batch
+    from vldrive.tokenizer import default_tokenizer
+    store = build_frame_store(str(root), cfg, progress=False)
+    rb = store.route_no["routes/b"]
+    entries = [{"route_no": rb, "start_frame": 0, "end_frame": 29,
+                "instruction": "Turn left.", "route_path": "routes/b"}]
+    s = ClipSampler(entries, {}, 12, 2, 0.0)
+    spec = s.clip(entries[0], 15, False)
+    d = np.linspace(0.0, 3.0, store.routes[rb].n).astype(np.float32)
+    K = cfg.heads.num_waypoints
+
+    def feats_of(sp):
+        return torch.zeros(len(sp.frames), 3, 8)
+    tok = default_tokenizer()
+    short = s.clip(entries[0], 5, False)            # padded in the batch: weight 1 there
+    b = _clip_batch([spec, short], store, feats_of, tok, K, divergence={rb: d},
+                    decision_weight=2.0)
+    np.testing.assert_allclose(b["frame_weight"][0].numpy(), 1.0 + 2.0 * d[spec.frames])
+    pad = len(spec.frames) - len(short.frames)
+    np.testing.assert_allclose(b["frame_weight"][1, pad:].numpy(), 1.0 + 2.0 * d[short.frames])
+    assert (b["frame_weight"][1, :pad] == 1.0).all()
+    assert _clip_batch([spec], store, feats_of, tok, K)["frame_weight"] is None
+    # a route without labels weighs 1 everywhere
+    b = _clip_batch([spec], store, feats_of, tok, K, divergence={rb + 1: d}, decision_weight=2.0)
+    assert (b["frame_weight"] == 1.0).all()

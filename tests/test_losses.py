@@ -98,3 +98,21 @@ def test_gumbel_mask_is_stochastic_in_training_deterministic_in_eval():
         d = m.forward_clip(feats, texts).keep
     assert torch.equal(c, d)
     assert (c.sum(-1) >= cfg.pruning.min_keep).all()
+
+
+def test_frame_weighted_waypoint_loss_is_the_weighted_mean_of_the_frames_l1():
+    cfg, m, feats, wp, end, texts = _setup()
+    out = m.forward_clip(feats, texts)
+    per_frame = (out.waypoints - wp).abs().mean((-1, -2))                 # (B, T)
+    w = torch.tensor([[1.0, 1.0, 5.0, 1.0, 3.0, 1.0], [1.0, 2.0, 1.0, 1.0, 1.0, 7.0]])
+    got = vldrive_loss(out, wp, end, cfg, frame_weight=w).waypoint
+    assert torch.allclose(got, (per_frame * w).sum() / w.sum(), atol=1e-6)
+    ones = vldrive_loss(out, wp, end, cfg, frame_weight=torch.ones(2, 6)).waypoint
+    assert torch.allclose(ones, vldrive_loss(out, wp, end, cfg).waypoint, atol=1e-7)
+    assert not torch.allclose(got, ones)
+    # padding frames (frame_valid False) carry no weight whatever the weight says
+    fv = torch.ones(2, 6, dtype=torch.bool)
+    fv[1, :2] = False
+    got = vldrive_loss(out, wp, end, cfg, frame_valid=fv, frame_weight=w).waypoint
+    wf = w * fv
+    assert torch.allclose(got, (per_frame * wf).sum() / wf.sum(), atol=1e-6)

@@ -33,9 +33,12 @@ class LossTerms:
 
 
 def vldrive_loss(out: ClipOutput, waypoints: torch.Tensor, end_labels: torch.Tensor,
-                 cfg: VLDriveConfig, frame_valid: torch.Tensor | None = None) -> LossTerms:
+                 cfg: VLDriveConfig, frame_valid: torch.Tensor | None = None,
+                 frame_weight: torch.Tensor | None = None) -> LossTerms:
     """waypoints (B, T, K, 2) targets in the model frame; end_labels (B, T) long in {0, 1};
-    frame_valid (B, T) bool marks real (non-padding) frames (default all)."""
+    frame_valid (B, T) bool marks real (non-padding) frames (default all); frame_weight
+    (B, T) float > 0 weights each frame's waypoint L1 (normalised by the weights' sum, so the
+    scale stays an L1's; default all 1)."""
     lw = cfg.loss
     B, T = end_labels.shape
     if frame_valid is None:
@@ -43,7 +46,11 @@ def vldrive_loss(out: ClipOutput, waypoints: torch.Tensor, end_labels: torch.Ten
     sup = out.lm_frames & frame_valid                                   # (B, T)
     nsup = sup.sum().clamp(min=1)
     l1 = (out.waypoints.float() - waypoints.float()).abs().mean(dim=(-1, -2))   # (B, T)
-    wp_loss = (l1 * sup).sum() / nsup
+    if frame_weight is None:
+        wp_loss = (l1 * sup).sum() / nsup
+    else:
+        fw = frame_weight.float() * sup                                 # (B, T)
+        wp_loss = (l1 * fw).sum() / fw.sum().clamp(min=1e-6)
     ce = F.cross_entropy(out.end_logits.float().reshape(-1, 2), end_labels.reshape(-1),
                          reduction="none").reshape(B, T)
     # class weighting: a positive frame counts end_pos_weight times (normalised by the

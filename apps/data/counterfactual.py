@@ -41,7 +41,7 @@ import os
 
 import numpy as np
 
-__all__ = ["FILE", "Alternatives", "read_counterfactual", "relabel"]
+__all__ = ["FILE", "Alternatives", "divergence", "read_counterfactual", "relabel"]
 
 FILE = "counterfactual.json"
 
@@ -112,6 +112,40 @@ def read_counterfactual(root: str, routes: dict[str, int]) -> dict[int, list[dic
             alts.append(dict(a, waypoints=w))
         if alts:
             out[no] = alts
+    return out
+
+
+def divergence(cf: dict[int, list[dict]], store) -> dict[int, np.ndarray]:
+    """``{route_no: (n,) float32}``: at each frame of a labelled route, how far apart the plans
+    for its instructions lie — the largest mean |Δ| (m, over the K waypoints and x / y, the
+    waypoint loss's own L1) between any two of the route's own plan and the alternatives'
+    that label that frame; 0 where only one plan is known. It is ~0 far from the junction
+    (every instruction drives the same road) and peaks where the routes part, so it marks the
+    frames whose targets only the instruction can tell apart (``vldrive train
+    --decision-weight``)."""
+    out: dict[int, np.ndarray] = {}
+    for no, alts in cf.items():
+        r = store.routes[no]
+        n = min(max(len(a["waypoints"]) for a in alts), r.n)
+        own = np.asarray(r.waypoints[:n], np.float32)                    # (n, K, 2)
+        own_ok = np.asarray(r.waypoint_valid[:n]).all(axis=1)            # (n,)
+        plans = [(own, own_ok)]
+        for a in alts:
+            w = np.zeros_like(own)
+            m = min(len(a["waypoints"]), n)
+            w[:m] = a["waypoints"][:m]
+            ok = np.zeros(n, bool)
+            ok[:m] = True
+            plans.append((w, ok))
+        d = np.zeros(n, np.float32)
+        for i in range(len(plans)):
+            for j in range(i + 1, len(plans)):
+                (wi, oi), (wj, oj) = plans[i], plans[j]
+                dij = np.abs(wi - wj).mean(axis=(1, 2))                  # (n,)
+                d = np.maximum(d, np.where(oi & oj, dij, 0.0))
+        full = np.zeros(r.n, np.float32)
+        full[:n] = d
+        out[no] = full
     return out
 
 
