@@ -81,12 +81,18 @@ def drive(model, tok, feats: torch.Tensor, instruction: str, n: int) -> np.ndarr
 def first_branch_s(route_name: str) -> float | None:
     """s (m) along the route where the same seed's exit-1 and exit-2 routes part (> 0.5 m
     apart): the first branch of the ring. None for a route that is not a roundabout's."""
+    return branch_s(route_name, 1)
+
+
+def branch_s(route_name: str, k: int) -> float | None:
+    """s (m) along the route where the same seed's exit-k and exit-(k+1) routes part (> 0.5 m
+    apart): the ring's k-th branch. None for a route that is not a roundabout's."""
     from sim.scenarios import make_scenario
     scen, _, seed = route_name.partition("/seed")
     if not scen.startswith("roundabout-exit-") or not seed.isdigit():
         return None
-    a = make_scenario("roundabout-exit-1", int(seed)).route
-    b = make_scenario("roundabout-exit-2", int(seed)).route
+    a = make_scenario(f"roundabout-exit-{k}", int(seed)).route
+    b = make_scenario(f"roundabout-exit-{k + 1}", int(seed)).route
     s = np.arange(0.0, min(a.length, b.length), 0.25)
     apart = np.linalg.norm(a.points_at(s) - b.points_at(s), axis=-1) > 0.5
     return float(s[int(np.argmax(apart))]) if apart.any() else None
@@ -172,17 +178,22 @@ def main(argv=None) -> int:
                 true_k = list(scen).index(true_s)
                 disp = [np.linalg.norm(preds[s][:, -1] - preds[true_s][:, -1], axis=-1)
                         for s in scen if s != true_s]
-                branch = {}
+                branch, branch2 = {}, {}
                 if fam == "roundabout":
-                    sb = first_branch_s(name)
                     rs = route_s(args.data, name, n)
-                    at = valid & (rs >= sb - 15.0) & (rs <= sb + 3.0) if sb is not None else \
-                        np.zeros(n, bool)
-                    if at.any():
-                        branch = {"s_branch": sb, "frames": int(at.sum()),
-                                  "expert_lat": float(target[at, -1, 0].mean()),
-                                  "model_lat": {s: float(pr[at, -1, 0].mean())
-                                                for s, pr in preds.items()}}
+                    # the first branch on every route; the second (exit 2 leaves) on the routes
+                    # still on the ring there: does the model count the exits it passed?
+                    for k, into in ((1, branch), (2, branch2)):
+                        if k == 2 and true_s == "roundabout-exit-1":
+                            continue
+                        sb = branch_s(name, k)
+                        at = valid & (rs >= sb - 15.0) & (rs <= sb + 3.0) if sb is not None \
+                            else np.zeros(n, bool)
+                        if at.any():
+                            into.update({"s_branch": sb, "frames": int(at.sum()),
+                                         "expert_lat": float(target[at, -1, 0].mean()),
+                                         "model_lat": {s: float(pr[at, -1, 0].mean())
+                                                       for s, pr in preds.items()}})
                 cf_path = os.path.join(args.data, name, "counterfactual.json")
                 cf = {}
                 if os.path.isfile(cf_path):
@@ -190,7 +201,7 @@ def main(argv=None) -> int:
                         cf = counterfactual_l1(preds, target, valid,
                                                json.load(f)["alternatives"], true_s)
                 rows.append({"route": name, "frames": n, "manoeuvre_frames": int(man.sum()),
-                             "branch": branch, "counterfactual": cf,
+                             "branch": branch, "branch2": branch2, "counterfactual": cf,
                              "l1": {s: float(v[valid].mean()) for s, v in l1.items()},
                              "l1_manoeuvre": {s: float(v[man].mean()) if man.any() else None
                                               for s, v in l1.items()},
@@ -230,11 +241,14 @@ def main(argv=None) -> int:
         lines.append(f"| {true_s} | {len(rows)} | {' · '.join(cells)} | "
                      f"{np.mean(tb):.2f} | {np.mean([r['disp_mean'] for r in rows]):.2f} / "
                      f"{np.max([r['disp_max'] for r in rows]):.2f} |")
-    br = {t: [r["branch"] for r in rows if r.get("branch")] for t, rows in res.items()
-          if t.startswith("roundabout")}
-    if any(br.values()):
+    for key, title in (("branch", "The roundabout's first branch (exit 1 leaves the ring)"),
+                       ("branch2", "The roundabout's second branch (exit 2 leaves the ring)")):
+        br = {t: [r[key] for r in rows if r.get(key)] for t, rows in res.items()
+              if t.startswith("roundabout")}
+        if not any(br.values()):
+            continue
         scen = FAMILIES["roundabout"]
-        lines += ["\n## The roundabout's first branch (exit 1 leaves the ring)\n",
+        lines += [f"\n## {title}\n",
                   "Frames from 15 m before to 3 m after the branch; the last planned waypoint's "
                   "lateral position (m, right +), mean over the frames and routes.\n",
                   "| route's exit | routes (frames) | expert | " +

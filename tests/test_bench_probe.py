@@ -20,6 +20,20 @@ def test_first_branch_is_where_exit_1_leaves_the_ring():
     assert ip.first_branch_s("intersection-left/seed00001") is None
 
 
+def test_second_branch_is_where_exit_2_leaves_the_ring_after_the_first():
+    ip = load_bench("instruction_probe")
+    for seed in (0, 7):
+        s1 = ip.branch_s(f"roundabout-exit-2/seed{seed:05d}", 1)
+        s2 = ip.branch_s(f"roundabout-exit-2/seed{seed:05d}", 2)
+        assert s1 == ip.first_branch_s(f"roundabout-exit-2/seed{seed:05d}")
+        assert s2 == ip.branch_s(f"roundabout-exit-3/seed{seed:05d}", 2)
+        two = make_scenario("roundabout-exit-2", seed)
+        three = make_scenario("roundabout-exit-3", seed)
+        assert s1 + 5.0 < s2 < two.info["s_exit"]
+        gap = lambda x: float(np.linalg.norm(two.route.point_at(x) - three.route.point_at(x)))
+        assert gap(s2 - 1.0) <= 0.5 < gap(s2 + 5.0)
+
+
 def test_counterfactual_l1_scores_the_decision_frames_against_the_siblings_plan():
     ip = load_bench("instruction_probe")
     n, K = 40, 5
