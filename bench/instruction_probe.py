@@ -99,6 +99,24 @@ def branch_s(route_name: str, k: int) -> float | None:
 
 
 DECISION_FRAMES = 20     # the counterfactual table's frames: the last ones before the branch
+RING_BINS = np.arange(40.0, 152.5, 7.5)     # s (m) bins of the along-the-ring table
+
+
+def ring_profile(rs: np.ndarray, valid: np.ndarray, target: np.ndarray, preds: dict) -> dict:
+    """The last planned waypoint's lateral position (m, right +) in bins of route position s
+    (RING_BINS): the expert's and the model's under each instruction, {bin's lower s:
+    {"frames", "expert", instruction: mean}}. Where the plan leaves the ring (right) or stays on
+    it (left) shows which exit the model takes, branch by branch."""
+    b = np.digitize(rs, RING_BINS) - 1
+    out = {}
+    for k in range(len(RING_BINS) - 1):
+        at = valid & (b == k)
+        if at.any():
+            out[f"{RING_BINS[k]:g}"] = {"frames": int(at.sum()),
+                                        "expert": float(target[at, -1, 0].mean()),
+                                        **{s: float(pr[at, -1, 0].mean())
+                                           for s, pr in preds.items()}}
+    return out
 
 
 def counterfactual_l1(preds: dict, target: np.ndarray, valid: np.ndarray, alts: list[dict],
@@ -194,6 +212,9 @@ def main(argv=None) -> int:
                                          "expert_lat": float(target[at, -1, 0].mean()),
                                          "model_lat": {s: float(pr[at, -1, 0].mean())
                                                        for s, pr in preds.items()}})
+                profile = {}
+                if fam == "roundabout" and true_s != "roundabout-exit-1":
+                    profile = ring_profile(rs, valid, target, preds)
                 cf_path = os.path.join(args.data, name, "counterfactual.json")
                 cf = {}
                 if os.path.isfile(cf_path):
@@ -202,6 +223,7 @@ def main(argv=None) -> int:
                                                json.load(f)["alternatives"], true_s)
                 rows.append({"route": name, "frames": n, "manoeuvre_frames": int(man.sum()),
                              "branch": branch, "branch2": branch2, "counterfactual": cf,
+                             "ring_profile": profile,
                              "l1": {s: float(v[valid].mean()) for s, v in l1.items()},
                              "l1_manoeuvre": {s: float(v[man].mean()) if man.any() else None
                                               for s, v in l1.items()},
@@ -262,6 +284,30 @@ def main(argv=None) -> int:
             lines.append(f"| {t} | {len(bs)} ({sum(b['frames'] for b in bs)}) | "
                          f"{np.mean([b['expert_lat'] for b in bs]):+.2f} | " +
                          " | ".join(cells) + " |")
+    for t in ("roundabout-exit-2", "roundabout-exit-3"):
+        profs = [r["ring_profile"] for r in res.get(t, []) if r.get("ring_profile")]
+        keys = [f"{x:g}" for x in RING_BINS[:-1] if any(f"{x:g}" in p for p in profs)]
+        if not keys:
+            continue
+        scen = FAMILIES["roundabout"]
+        b1, b2 = (np.mean([r[k]["s_branch"] for r in res[t] if r.get(k)] or [np.nan])
+                  for k in ("branch", "branch2"))
+        lines += [f"\n## Along the ring: {t} routes\n",
+                  f"The last planned waypoint's lateral position (m, right +: leaving the ring; "
+                  f"left −: staying on it) by route position s (bins of "
+                  f"{RING_BINS[1] - RING_BINS[0]:g} m, frame-weighted mean over the routes); "
+                  f"the first branch is at s ≈ {b1:.1f} m, the second at s ≈ {b2:.1f} m.\n",
+                  "| | " + " | ".join(keys) + " |", "|---|" + "---:|" * len(keys)]
+
+        def cell(k, who):
+            fr = [(p[k]["frames"], p[k][who]) for p in profs if k in p]
+            n = sum(f for f, _ in fr)
+            return f"{sum(f * v for f, v in fr) / n:+.1f}"
+        lines.append("| expert | " + " | ".join(cell(k, "expert") for k in keys) + " |")
+        for s in scen:
+            label = f"told {s.split('-', 1)[1]}"
+            label = f"**{label}**" if s == t else label
+            lines.append(f"| {label} | " + " | ".join(cell(k, s) for k in keys) + " |")
     pairs = [(t, s) for t, rows in res.items() for s in FAMILIES[
         "roundabout" if t.startswith("roundabout") else "intersection"]
         if any(s in r.get("counterfactual", {}) for r in rows)]

@@ -53,3 +53,18 @@ def test_counterfactual_l1_scores_the_decision_frames_against_the_siblings_plan(
     assert abs(c["model"] - 0.5) < 1e-6                       # 1 m off in x, 0 in y
     assert abs(c["own_expert"] - 2.0) < 1e-6                  # 4 m in x, 0 in y
     assert abs(c["model_own"] - 0.5) < 1e-6
+
+
+def test_ring_profile_bins_the_last_waypoints_lateral_by_route_position():
+    ip = load_bench("instruction_probe")
+    n, K = 6, 5
+    rs = np.array([41.0, 44.0, 47.0, 50.0, 51.0, 200.0])     # bins 40, 40, 40, 47.5, 47.5, out
+    target = np.zeros((n, K, 2), np.float32)
+    target[:, -1, 0] = [1.0, 2.0, 3.0, -4.0, -6.0, 9.0]
+    valid = np.array([True, True, False, True, True, True])  # frame 2 has no full targets
+    pred = np.zeros((n, K, 2), np.float32)
+    pred[:, -1, 0] = [0.5, 0.5, 7.0, 2.0, 4.0, 1.0]
+    out = ip.ring_profile(rs, valid, target, {"roundabout-exit-2": pred})
+    assert list(out) == ["40", "47.5"]
+    assert out["40"] == {"frames": 2, "expert": 1.5, "roundabout-exit-2": 0.5}
+    assert out["47.5"] == {"frames": 2, "expert": -5.0, "roundabout-exit-2": 3.0}
