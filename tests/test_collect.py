@@ -421,6 +421,47 @@ def test_policy_drives_and_the_expert_labels_and_takes_over(policy_server, spec,
     assert [f["gps_x"] for f in ref_meas] != [f["gps_x"] for f in meas]
 
 
+def test_slip_angle_is_highway_env_direction_of_travel():
+    """slip_angle(v) is the angle between a highway-env vehicle's heading and the direction its
+    own kinematics move it in, for the steering it applied."""
+    from highway_env.road.road import Road, RoadNetwork
+    from highway_env.vehicle.kinematics import Vehicle
+    road = Road(RoadNetwork.straight_road_network(1))
+    for delta in (-0.5, -0.2, 0.0, 0.3):
+        v = Vehicle(road, [0.0, 0.0], heading=0.4, speed=8.0)
+        v.act({"steering": delta, "acceleration": 0.0})
+        p0, h0 = np.array(v.position, dtype=float), float(v.heading)
+        v.step(0.01)
+        d = np.array(v.position, dtype=float) - p0
+        assert np.arctan2(d[1], d[0]) - h0 == pytest.approx(collect_app.slip_angle(v), abs=1e-9)
+    assert collect_app.slip_angle(object()) == 0.0          # nothing applied yet: no slip
+
+
+def test_takeover_hands_back_on_a_curve():
+    """The expert takes over past either bound and hands back after TAKEOVER_MIN_TICKS once
+    the car is within a fifth of both, its heading taken along the direction of travel. On the
+    roundabout's ring the expert holds the lane with ≈ +0.1 rad of body heading error and a
+    slip angle of ≈ −0.1 rad (measured on a collected route): the body heading alone (slip 0)
+    never hands back there."""
+    ring = dict(lane_off=0.15, lane_dh=0.098, slip=-0.103)
+    for slip, back_after in ((ring["slip"], collect_app.TAKEOVER_MIN_TICKS), (0.0, None)):
+        t = collect_app.Takeover(1.5, 0.35)
+        assert not t.update(0.3, 0.2, slip) and not t.expert_in_control     # in bounds
+        assert t.update(1.6, 0.0) and t.expert_in_control                   # 1.6 m > 1.5 m
+        ticks = 0
+        while t.expert_in_control and ticks < 100:
+            assert not t.update(ring["lane_off"], ring["lane_dh"], slip)
+            ticks += 1
+        assert (ticks if not t.expert_in_control else None) == back_after
+    t = collect_app.Takeover(1.5, 0.35)
+    assert t.update(0.0, -0.36)                                              # heading bound
+    for _ in range(10):
+        t.update(0.31, 0.0)                                                  # 0.31 m > 1.5 / 5
+    assert t.expert_in_control
+    t.update(0.3, 0.0)
+    assert not t.expert_in_control
+
+
 def test_policy_arguments_are_checked(spec, tmp_path, cli_main, capsys):
     for pol, msg in (({}, "policy: needs the server's url"),
                      ({"url": "127.0.0.1:1", "transport": "udp"}, "policy: transport"),

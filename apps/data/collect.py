@@ -76,7 +76,8 @@ plan from the state the model put the car in. So the data holds the states the m
 reaches (a roundabout's ring entered too wide, a turn begun late) with the expert's way back
 from each: the cure for the covariate shift that expert-only data leaves. While the car is
 more than ``--takeover-m`` (1.5 m) off its route or ``--takeover-rad`` (0.35) off its heading
-the expert drives (after at least 5 ticks, until the car is within a fifth of both again),
+the expert drives (after at least 5 ticks, until the car is within a fifth of both again, the
+heading taken along the car's direction of travel: :class:`Takeover`),
 so a route the model would lose goes on and its failure point is labelled, not cut off. Each
 frame records ``driver`` ("policy" / "expert"); the model's ticks are never DART-perturbed.
 A policy run is reproducible where the model's answers are (same checkpoint, dtype, threads).
@@ -99,7 +100,7 @@ import shutil
 import sys
 import time
 
-__all__ = ["collect", "collect_route", "run_tasks", "rebuild_lists", "resolve_sensor_spec", "route_path",
+__all__ = ["collect", "collect_route", "Takeover", "slip_angle", "run_tasks", "rebuild_lists", "resolve_sensor_spec", "route_path",
            "add_arguments", "run", "DEFAULT_PRESET"]
 
 DEFAULT_PRESET = "vldrive-mini"
@@ -217,39 +218,59 @@ def _lane_pose(route, position, heading: float, s: float, np) -> tuple[float, fl
     return float(lateral), float(dh)
 
 
-class _PolicyDriver:
-    """A model behind a server (SDK client, torch-free) driving a collection route, and the
-    expert's takeover: it takes the car while the car is more than ``takeover_m`` off the
-    route (or ``takeover_rad`` off its heading) and hands it back once the car is within a
-    fifth of both again, after at least ``TAKEOVER_MIN_TICKS``."""
+def slip_angle(vehicle) -> float:
+    """The angle (rad) between a highway-env vehicle's heading and its direction of travel:
+    its kinematic bicycle moves along heading + β, β = atan(½·tan δ), δ the front-wheel angle
+    of the action it last applied. On the roundabout's ring (δ ≈ −0.2 rad) β ≈ −0.1 rad, so a
+    car that follows the ring exactly has a steady heading error of ≈ +0.1 rad."""
+    delta = float(getattr(vehicle, "action", {}).get("steering", 0.0))
+    return math.atan(0.5 * math.tan(delta))
 
-    def __init__(self, policy: dict, instruction: str):
-        from sim.client import Client
-        self.takeover_m = float(policy.get("takeover_m", TAKEOVER_M))
-        self.takeover_rad = float(policy.get("takeover_rad", TAKEOVER_RAD))
-        self.client = Client(policy["url"], transport=policy.get("transport", "grpc"))
-        self.sid = self.client.create_session(instruction).session_id
+
+class Takeover:
+    """DAgger's takeover rule. The expert takes the car while it is more than ``takeover_m``
+    off the route or ``takeover_rad`` off the route's heading; it hands the car back after at
+    least ``TAKEOVER_MIN_TICKS`` once the car is within a fifth of both again, the heading
+    now measured along the car's direction of travel (heading + slip angle). The body
+    heading alone never came back within a fifth on a curve: on the ring the expert holds
+    ≈ 0.1 rad of it (> 0.35 / 5) from the slip angle alone, so the expert kept every ring
+    it took over at the entry, and the data held none of the model's own ring states."""
+
+    def __init__(self, takeover_m: float = TAKEOVER_M, takeover_rad: float = TAKEOVER_RAD):
+        self.takeover_m, self.takeover_rad = float(takeover_m), float(takeover_rad)
         self.expert_in_control = False
         self._held = 0
 
-    def step(self, f: int, frame, instruction, notice) -> tuple[float, float, bool]:
-        r = self.client.step(self.sid, f, frame, instruction=instruction, notice=notice)
-        return float(r.steer), float(r.throttle), bool(r.brake)
-
-    def update_takeover(self, lane_off: float, lane_dh: float) -> bool:
-        """Update who drives this tick from the car's pose; → True when the expert takes
-        over on this tick."""
+    def update(self, lane_off: float, lane_dh: float, slip: float = 0.0) -> bool:
+        """Update who drives this tick from the car's pose against the route (lateral offset,
+        body heading error, slip angle); → True when the expert takes over on this tick."""
         off, dh = abs(float(lane_off)), abs(float(lane_dh))
         if self.expert_in_control:
             self._held += 1
             if (self._held >= TAKEOVER_MIN_TICKS and off <= self.takeover_m / 5
-                    and dh <= self.takeover_rad / 5):
+                    and abs(float(lane_dh) + float(slip)) <= self.takeover_rad / 5):
                 self.expert_in_control = False
             return False
         if off > self.takeover_m or dh > self.takeover_rad:
             self.expert_in_control, self._held = True, 0
             return True
         return False
+
+
+class _PolicyDriver:
+    """A model behind a server (SDK client, torch-free) driving a collection route, with the
+    expert's :class:`Takeover`."""
+
+    def __init__(self, policy: dict, instruction: str):
+        from sim.client import Client
+        self.takeover = Takeover(float(policy.get("takeover_m", TAKEOVER_M)),
+                                 float(policy.get("takeover_rad", TAKEOVER_RAD)))
+        self.client = Client(policy["url"], transport=policy.get("transport", "grpc"))
+        self.sid = self.client.create_session(instruction).session_id
+
+    def step(self, f: int, frame, instruction, notice) -> tuple[float, float, bool]:
+        r = self.client.step(self.sid, f, frame, instruction=instruction, notice=notice)
+        return float(r.steer), float(r.throttle), bool(r.brake)
 
     def close(self) -> None:
         try:
@@ -346,9 +367,9 @@ def collect_route(root: str, scenario: str, seed: int, sensor_spec: dict | None 
                 # the model is stepped on every tick (its session sees the whole route, as
                 # served); it drives unless the expert has taken over
                 ps, pt, pb = driver.step(f, fr, instruction, notice)
-                if driver.update_takeover(lane_off, lane_dh):
+                if driver.takeover.update(lane_off, lane_dh, slip_angle(ego)):
                     takeovers += 1
-                if not driver.expert_in_control:
+                if not driver.takeover.expert_in_control:
                     by_policy, perturbed, left = True, False, 0
                     steer, throttle, brake = ps, pt, pb
                     n_policy += 1
