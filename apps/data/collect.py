@@ -100,8 +100,8 @@ import shutil
 import sys
 import time
 
-__all__ = ["collect", "collect_route", "Takeover", "slip_angle", "run_tasks", "rebuild_lists", "resolve_sensor_spec", "route_path",
-           "add_arguments", "run", "DEFAULT_PRESET"]
+__all__ = ["collect", "collect_route", "Takeover", "slip_angle", "run_tasks", "rebuild_lists",
+           "resolve_sensor_spec", "route_path", "add_arguments", "run", "DEFAULT_PRESET"]
 
 DEFAULT_PRESET = "vldrive-mini"
 ENTRIES_FILE = "collect_entries.json"
