@@ -654,7 +654,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help=f"torch threads of the in-process engine (default {DEFAULT_THREADS})")
     p.add_argument("--max-steps", type=int, default=None, help=argparse.SUPPRESS)
     p.add_argument("--route-m", type=float, default=None, help=argparse.SUPPRESS)
-    p.add_argument("--scenarios", default=None, help=argparse.SUPPRESS)
+    # screening a change that touches one scenario need not drive the whole split
+    p.add_argument("--scenarios", default=None,
+                   help="drive only these scenarios or groups of the split (comma-separated, "
+                        "e.g. roundabout-exit-2,roundabout-exit-3); each route keeps the split's "
+                        "length check")
 
 
 def run(args) -> int:
