@@ -462,6 +462,27 @@ def test_takeover_hands_back_on_a_curve():
     assert not t.expert_in_control
 
 
+def test_only_the_experts_collisions_make_a_dagger_route_a_bad_case():
+    """A collision marks a route's entries bad (skipped in training) only when the expert drove
+    into it: on a DAgger route the model's collisions keep the route, with the expert's labels
+    of the frames before them. An infraction's step counts the ticks applied, so the frame
+    that drove into it is step - 1."""
+    from sim.scoring import Infraction
+
+    def hit(step, kind="collision_vehicle"):
+        return Infraction(kind, step, 0.1 * step, (0.0, 0.0), 0.6)
+
+    dagger = [{"driver": d} for d in ("policy", "policy", "expert", "expert", "policy")]
+    assert collect_app.expert_collisions([hit(2)], dagger) == 0          # frame 1: the model's
+    assert collect_app.expert_collisions([hit(3)], dagger) == 1          # frame 2: the expert's
+    assert collect_app.expert_collisions([hit(2), hit(4), hit(5)], dagger) == 1
+    assert collect_app.expert_collisions([hit(99)], dagger) == 0         # clamped to the last
+    assert collect_app.expert_collisions([hit(3, "off_lane")], dagger) == 0   # not a collision
+    expert = [{} for _ in range(5)]                                      # no driver: the expert's
+    assert collect_app.expert_collisions([hit(1), hit(5, "collision_static")], expert) == 2
+    assert collect_app.expert_collisions([hit(1)], []) == 1
+
+
 def test_policy_arguments_are_checked(spec, tmp_path, cli_main, capsys):
     for pol, msg in (({}, "policy: needs the server's url"),
                      ({"url": "127.0.0.1:1", "transport": "udp"}, "policy: transport"),

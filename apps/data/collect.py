@@ -46,7 +46,9 @@ the state after the route's last tick is not a frame):
   the first at 0), end_frame (the last tick before the next one, or the last frame), instruction
   (the exact text), instruction_id, instruction_args (``[x]`` where the text has a distance,
   else ``[]``), route_frames, bad_case (the route ended with a collision or RC < 100, or the
-  segment is shorter than 5 frames);
+  segment is shorter than 5 frames; with ``--policy-checkpoint``, only a collision while the
+  expert drove counts: one under the model is the model's, and the expert's labels around it
+  — braking for the car it hit — are what DAgger is for);
 * ``notice_instruction_list.json`` — ``{route_path: [{frame_id, instruction_id,
   instruction_args, instruction}]}`` from the notices the navigator gave (``--notices``, on by
   default).
@@ -100,8 +102,9 @@ import shutil
 import sys
 import time
 
-__all__ = ["collect", "collect_route", "Takeover", "slip_angle", "run_tasks", "rebuild_lists",
-           "resolve_sensor_spec", "route_path", "add_arguments", "run", "DEFAULT_PRESET"]
+__all__ = ["collect", "collect_route", "Takeover", "slip_angle", "expert_collisions", "run_tasks",
+           "rebuild_lists", "resolve_sensor_spec", "route_path", "add_arguments", "run",
+           "DEFAULT_PRESET"]
 
 DEFAULT_PRESET = "vldrive-mini"
 ENTRIES_FILE = "collect_entries.json"
@@ -216,6 +219,21 @@ def _lane_pose(route, position, heading: float, s: float, np) -> tuple[float, fl
     s_p, lateral, _, _ = route.project(position, hint=hint, back=20, ahead=40)
     dh = (float(heading) - route.heading_at(s_p) + math.pi) % (2 * math.pi) - math.pi
     return float(lateral), float(dh)
+
+
+def expert_collisions(infractions, meas: list[dict]) -> int:
+    """Collisions of a route that happened while the expert drove: every one of an expert
+    route; of a DAgger route (frames with a ``driver``) those whose frame was the expert's.
+    An infraction's ``step`` counts the ticks applied, so the controls that led into it are
+    those of frame ``step - 1``."""
+    n = 0
+    for inf in infractions:
+        if not inf.kind.startswith("collision"):
+            continue
+        f = min(max(int(inf.step) - 1, 0), len(meas) - 1) if meas else 0
+        if not meas or meas[f].get("driver", "expert") == "expert":
+            n += 1
+    return n
 
 
 def slip_angle(vehicle) -> float:
@@ -434,7 +452,7 @@ def collect_route(root: str, scenario: str, seed: int, sensor_spec: dict | None 
     if cf is not None:
         _write_atomic(os.path.join(tmp, CF_FILE), json.dumps(cf, separators=(",", ":")))
     res = sim.result()
-    collided = res.collisions > 0
+    collided = expert_collisions(res.infractions, meas) > 0
     nav = [e for e in sim.spoken if e["kind"] == "navigation" and e["step"] < n]
     entries = []
     for j, e in enumerate(nav):
