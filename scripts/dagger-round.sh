@@ -1,0 +1,49 @@
+#!/usr/bin/env bash
+# One DAgger round of issue 14 (candidate 22's; candidate 21's drew its roundabout routes 3×):
+# MODEL drives the junction routes — the roundabout's exits 2 / 3 and the three intersection
+# turns, 8 routes each from route seed SEED — while the simulator's expert labels every frame
+# and takes over past the bounds (`vldrive collect --policy-checkpoint`); the new routes are
+# merged with DATA (hard links, its built caches reused) and MODEL is fine-tuned on the result
+# for 300 steps at lr 3e-4, the DAgger routes (route seeds 7000-7999) drawn WEIGHT times as often.
+#
+#   scripts/dagger-round.sh MODEL DATA SEED OUT [WEIGHT=2]
+#
+# Writes WORKDIR/dagger-SEED-{roundabout,intersection} (the collected routes), WORKDIR/data-SEED
+# (the merged dataset, the DATA of the next round) and OUT (the training run; the model in
+# OUT/model), WORKDIR being DATA's parent. Measured on the 2-core dev machine: collection
+# ~4 + 3 min alone, feature encoding of the new ~9k frames ~3 min, 300 steps ~5.5 min (2 threads).
+# Run it alone: a second busy process makes 2-thread torch collapse.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+if [ $# -lt 4 ]; then
+  echo "usage: $0 MODEL DATA SEED OUT [WEIGHT]" >&2
+  exit 2
+fi
+MODEL=$1; DATA=${2%/}; SEED=$3; OUT=$4; WEIGHT=${5:-2}
+case $SEED in 7[0-9][0-9][0-9]) ;; *) echo "SEED: must lie in 7000-7999 (the DAgger routes' \
+seeds, which the weights pick out), got $SEED" >&2; exit 2 ;; esac
+[ -f "$MODEL/config.json" ] || { echo "MODEL: $MODEL/config.json not found" >&2; exit 2; }
+[ -f "$DATA/dataset_index.txt" ] || { echo "DATA: $DATA/dataset_index.txt not found" >&2; exit 2; }
+PY=${PY:-.venv/bin/python}
+WORK=$(dirname "$DATA")
+export OMP_WAIT_POLICY=PASSIVE
+start=$(date +%s)
+
+# 1. the model drives, the expert labels (no steering noise: the model's own errors are the point)
+for part in roundabout:roundabout-exit-2,roundabout-exit-3 \
+            intersection:intersection-left,intersection-right,intersection-straight; do
+  OMP_NUM_THREADS=1 "$PY" -m apps.cli collect --out "$WORK/dagger-$SEED-${part%%:*}" \
+      --scenarios "${part#*:}" --routes 8 --seed "$SEED" --noise 0 \
+      --policy-checkpoint "$MODEL" --workers 2
+done
+
+# 2. one dataset: DATA's routes and caches plus the new routes
+"$PY" -m apps.data.merge "$WORK/data-$SEED" "$DATA" \
+    "$WORK/dagger-$SEED-roundabout" "$WORK/dagger-$SEED-intersection"
+
+# 3. fine-tune MODEL (its training flags: candidate 14's recipe)
+"$PY" -m apps.cli train --recipe mini-lm --data "$WORK/data-$SEED" --out "$OUT" --seed 0 \
+    --init "$MODEL" --no-progress --steps 300 --lr 3e-4 --warmup 20 --threads 2 \
+    --instruction-weight 0.5 --counterfactual 0.5 --lm-frame-stride 4 --clip-frames 100 \
+    --sample-weights "(roundabout-exit-[23]|intersection-.*)/seed07.*=$WEIGHT"
+echo "DAgger round from $MODEL written to $OUT/model in $(( $(date +%s) - start )) s"
