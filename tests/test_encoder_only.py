@@ -3,6 +3,7 @@ bit for bit and draws every other weight as a fresh model of the same seed would
 import importlib.util
 from pathlib import Path
 
+import pytest
 import torch
 
 from vldrive.checkpoint import load_checkpoint, save_checkpoint
@@ -45,6 +46,5 @@ def test_keeps_the_encoder_and_reinitialises_the_rest(tmp_path):
 
 
 def test_refuses_a_checkpoint_directory_that_is_missing(tmp_path):
-    import pytest
     with pytest.raises(FileNotFoundError, match="config.json"):
         _script().main([str(tmp_path / "nope"), str(tmp_path / "dst")])
