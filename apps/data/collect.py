@@ -230,7 +230,7 @@ def expert_collisions(infractions, meas: list[dict]) -> int:
     for inf in infractions:
         if not inf.kind.startswith("collision"):
             continue
-        f = min(max(int(inf.step) - 1, 0), len(meas) - 1) if meas else 0
+        f = min(max(int(inf.step) - 1, 0), len(meas) - 1)
         if not meas or meas[f].get("driver", "expert") == "expert":
             n += 1
     return n
