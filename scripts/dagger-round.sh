@@ -41,9 +41,13 @@ done
 "$PY" -m apps.data.merge "$WORK/data-$SEED" "$DATA" \
     "$WORK/dagger-$SEED-roundabout" "$WORK/dagger-$SEED-intersection"
 
-# 3. fine-tune MODEL (its training flags: candidate 14's recipe)
+# 3. fine-tune MODEL (its training flags: candidate 14's recipe, at MODEL's own LM-frame stride:
+# an 8 s or 12 s window; clips of 25 LM frames, longer than the 20-frame window, so eviction
+# is trained)
+STRIDE=$("$PY" -c "import json, sys; print(json.load(open(sys.argv[1]))['config']['lm_frame_stride'])" \
+    "$MODEL/config.json")
 "$PY" -m apps.cli train --recipe mini-lm --data "$WORK/data-$SEED" --out "$OUT" --seed 0 \
     --init "$MODEL" --no-progress --steps 300 --lr 3e-4 --warmup 20 --threads 2 \
-    --instruction-weight 0.5 --counterfactual 0.5 --lm-frame-stride 4 --clip-frames 100 \
+    --instruction-weight 0.5 --counterfactual 0.5 --lm-frame-stride "$STRIDE" --clip-frames $(( 25 * STRIDE )) \
     --sample-weights "(roundabout-exit-[23]|intersection-.*)/seed07.*=$WEIGHT"
 echo "DAgger round from $MODEL written to $OUT/model in $(( $(date +%s) - start )) s"
