@@ -219,20 +219,32 @@ def route_weights(store, spec: str) -> "np.ndarray | None":
     return w
 
 
+def routes_named(store, spec: str) -> "np.ndarray | None":
+    """(n_routes,) bool: the store's routes that a pattern of ``spec`` names, whatever its
+    weight (a weight of 1 names routes without reweighting them); None for ""."""
+    import numpy as np
+    rules = parse_sample_weights(spec)
+    if not rules:
+        return None
+    return np.array([any(_route_matches(rx, r.name) for rx, _ in rules) for r in store.routes])
+
+
 def _route_matches(rx: "re.Pattern", route: str) -> bool:
     """A route's directory as dataset_index.txt names it (a trailing "/" dropped) matches
     ``rx`` in full: the one rule of --routes and --sample-weights."""
     return rx.fullmatch(route.rstrip("/")) is not None
 
 
-def _mix_share(route_of, p_base, p_mix, weights) -> dict:
-    """The share of the draws that fall on the up- / down-weighted routes (weight ≠ 1), without
-    and with the weights; printed so that a run says what mix it trained on."""
+def _mix_share(route_of, p_base, p_mix, named) -> dict:
+    """The share of the draws that fall on the routes the patterns name (``routes_named``;
+    at weight 1 too, so that a DAgger round drawn as often as the rest still says how much of
+    the mix it is), without and with the weights; printed so that a run says what mix it
+    trained on."""
     import numpy as np
-    on = np.array([weights[r] != 1.0 for r in route_of])
+    on = np.array([bool(named[r]) for r in route_of])
     out = {"unweighted": round(float(np.sum(np.asarray(p_base)[on])), 4),
            "weighted": round(float(np.sum(np.asarray(p_mix)[on])), 4)}
-    print(f"[train] sample_weights: the routes they reweight take {out['weighted']:.1%} of the "
+    print(f"[train] sample_weights: the routes they name take {out['weighted']:.1%} of the "
           f"draws ({out['unweighted']:.1%} unweighted)", file=sys.stderr, flush=True)
     return out
 
@@ -467,6 +479,7 @@ def train(c: TrainConfig, progress: bool = True, stop_at: int | None = None) -> 
     if not train_routes:
         raise ValueError("data: every route fell into the validation split")
     mix = route_weights(store, c.sample_weights)                        # (n_routes,) or None
+    named = routes_named(store, c.sample_weights)                       # (n_routes,) or None
     mix_share = None
     amp = dict(device_type="cpu", dtype=torch.bfloat16, enabled=c.bf16)
 
@@ -508,7 +521,7 @@ def train(c: TrainConfig, progress: bool = True, stop_at: int | None = None) -> 
             p_tr = np.array([mix[i] for i, _ in tr], np.float64)
             p_tr /= p_tr.sum()
             mix_share = _mix_share([i for i, _ in tr], np.full(len(tr), 1.0 / len(tr)), p_tr,
-                                   mix)
+                                   named)
 
         def train_loss():
             if p_tr is None:              # the draws of every run before sample_weights
@@ -559,7 +572,7 @@ def train(c: TrainConfig, progress: bool = True, stop_at: int | None = None) -> 
                               p_decision=c.counterfactual_decisions)
         if mix is not None:
             mix_share = _mix_share([e["route_no"] for e in tr_e], sampler.p_unweighted,
-                                   sampler.p, mix)
+                                   sampler.p, named)
         vsampler = ClipSampler(va_e, notices, c.clip_frames, cfg.lm_frame_stride, c.p_end,
                                cfg.mefa.memory_frames, max_lm_frames=max_lm) \
             if va_e else None

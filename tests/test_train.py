@@ -279,7 +279,8 @@ def test_routes_option_trains_on_exactly_the_matching_routes(root, tmp_path):
 def test_sample_weights_reweight_the_draws_of_both_stages(root, tmp_path):
     """--sample-weights "routes/b=3": route b's share of the draws is 3u / (3u + 1 − u) for its
     unweighted share u, in the encoder stage (frames) and the LM stage (clips); the draws, and
-    so the losses, differ from the unweighted run's; bad specs are refused by name."""
+    so the losses, differ from the unweighted run's; a weight of 1 still reports the share of
+    the routes it names; bad specs are refused by name."""
     kw = dict(steps=4, val_every=4, val_fraction=0.0)
     for recipe, init in (("tiny-encoder", None), ("tiny-lm", "enc")):
         extra = {} if init is None else {"init": str(tmp_path / "enc" / "model")}
@@ -294,6 +295,11 @@ def test_sample_weights_reweight_the_draws_of_both_stages(root, tmp_path):
                     ["train"]]
                 for n in (f"{recipe}-w", "enc" if init is None else f"{recipe}-plain")}
         assert not np.allclose(*loss.values(), rtol=1e-4), recipe
+    # weight 1 names route b without reweighting it: its share is reported, and unchanged
+    one = train(_tc(root, tmp_path / "lm-w1", "tiny-lm", sample_weights="routes/b=1",
+                    init=str(tmp_path / "enc" / "model"), **kw), progress=False)
+    assert 0.0 < one["mix_share"]["unweighted"] < 1.0
+    assert one["mix_share"]["weighted"] == pytest.approx(one["mix_share"]["unweighted"], abs=1e-6)
     for bad in ("routes/b", "routes/b=0", "routes/b=-1", "routes/b=x", "(=2", "=2"):
         with pytest.raises(ValueError, match=r"^sample_weights: "):
             TrainConfig(data=str(root), sample_weights=bad).validate()
