@@ -210,13 +210,7 @@ def route_weights(store, spec: str) -> "np.ndarray | None":
     rules = parse_sample_weights(spec)
     if not rules:
         return None
-    w = np.ones(len(store.routes), np.float64)
-    for i, r in enumerate(store.routes):
-        for rx, weight in rules:
-            if _route_matches(rx, r.name):
-                w[i] = weight
-                break
-    return w
+    return np.array([_rule_weight(rules, r.name) or 1.0 for r in store.routes], np.float64)
 
 
 def routes_named(store, spec: str) -> "np.ndarray | None":
@@ -226,7 +220,12 @@ def routes_named(store, spec: str) -> "np.ndarray | None":
     rules = parse_sample_weights(spec)
     if not rules:
         return None
-    return np.array([any(_route_matches(rx, r.name) for rx, _ in rules) for r in store.routes])
+    return np.array([_rule_weight(rules, r.name) is not None for r in store.routes])
+
+
+def _rule_weight(rules, route: str) -> float | None:
+    """The weight of the first rule whose pattern matches ``route``; None if none does."""
+    return next((weight for rx, weight in rules if _route_matches(rx, route)), None)
 
 
 def _route_matches(rx: "re.Pattern", route: str) -> bool:
