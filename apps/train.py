@@ -44,6 +44,10 @@ class TrainConfig:
     preset: str = "vldrive-mini"       # model config when not starting from --init
     init: str | None = None            # checkpoint directory to start from
     train_encoder: bool = False        # stage lm: train the encoder too (no feature cache)
+    # stage lm: the feature cache encodes through the encoder's inference fast path (what the
+    # server runs; ×1.3–2.0 a frame); --no-fast-features the eager encoder, as every run before
+    # it did (the bf16 roundings differ, so the two caches are kept apart)
+    fast_features: bool = True
     steps: int = 1000
     batch: int = 8
     lr: float = 1e-3
@@ -591,7 +595,7 @@ def train(c: TrainConfig, progress: bool = True, stop_at: int | None = None) -> 
                 p.requires_grad_(False)
             cache = build_feature_cache(store, model.encoder, lut,
                                         dtype=torch.bfloat16 if c.bf16 else torch.float32,
-                                        progress=progress)
+                                        progress=progress, fast=c.fast_features)
 
             def feats_of(s):
                 return cache.clip(s.route_no, s.frames)

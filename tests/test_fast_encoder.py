@@ -140,3 +140,14 @@ def test_model_fast_path_is_inference_only_and_outside_the_state_dict():
     assert m.__dict__["_fast_encoder"] is not None
     with pytest.raises(ValueError, match="encoder: the fast path is for inference"):
         build_fast_encoder(m.encoder.train())
+
+
+def test_building_the_fast_path_leaves_the_global_rng_alone():
+    # its folded layers are fresh nn.Conv2d / nn.Linear modules (random init, then overwritten);
+    # a training run that builds one for its feature cache must draw the batches of one that
+    # found the cache built
+    enc = _encoder(VLDriveConfig.from_name("vldrive-tiny").encoder)
+    torch.manual_seed(7)
+    before = torch.get_rng_state()
+    build_fast_encoder(enc)
+    assert torch.equal(torch.get_rng_state(), before)

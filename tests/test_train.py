@@ -54,12 +54,25 @@ def test_feature_cache_equals_the_encoder(root, cfg):
     enc = LMDriveEncoder(cfg.encoder).eval()
     store = build_frame_store(str(root), cfg, progress=False)
     lut = SensorCodec(cfg).lut
-    cache = build_feature_cache(store, enc, lut, batch=7, progress=False)
     rb = store.route_no["routes/b"]
     frames = np.arange(3, 11)
+    x = to_encoder_inputs(store.batch([(rb, int(f)) for f in frames]), lut)
     with torch.no_grad():
-        ref = enc(to_encoder_inputs(store.batch([(rb, int(f)) for f in frames]), lut))
-    torch.testing.assert_close(cache.clip(rb, frames), ref.half().float(), rtol=0, atol=0)
+        ref = enc(x)                                                    # (8, N, C) fp32
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            ref_bf = enc(x).float()
+    # the eager path: exactly the encoder's output, rounded to float16
+    eager = build_feature_cache(store, enc, lut, batch=7, progress=False, fast=False)
+    torch.testing.assert_close(eager.clip(rb, frames), ref.half().float(), rtol=0, atol=0)
+    # the fast path (the default): the same function up to float rounding (one float16 step)
+    cache = build_feature_cache(store, enc, lut, batch=7, progress=False)
+    assert cache.key != eager.key and cache.path != eager.path
+    torch.testing.assert_close(cache.clip(rb, frames), ref, rtol=2e-3, atol=2e-4)
+    # … and in bf16 no further from the fp32 features than the eager bf16 path is
+    fast_bf = build_feature_cache(store, enc, lut, dtype=torch.bfloat16, batch=7, progress=False)
+    err_fast = (fast_bf.clip(rb, frames) - ref).abs().max().item()
+    err_eager = (ref_bf - ref).abs().max().item()
+    assert 0 < err_fast <= 2 * err_eager, (err_fast, err_eager)
     with torch.no_grad():                       # other weights → another cache
         enc.velocity_fc.bias.add_(1.0)
     assert build_feature_cache(store, enc, lut, progress=False).key != cache.key

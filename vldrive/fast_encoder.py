@@ -377,5 +377,9 @@ class FastEncoder(nn.Module):
 
 
 def build_fast_encoder(enc: LMDriveEncoder) -> FastEncoder:
-    with torch.no_grad():
+    # the folded layers are new nn.Conv2d / nn.Linear modules, whose constructors draw a random
+    # init (then overwritten): building under a forked RNG keeps the global torch RNG where it
+    # was, so a training run draws the same batches whether or not it built a fast encoder
+    # (apps.data.features builds one only for frames not cached yet)
+    with torch.random.fork_rng(devices=[]), torch.no_grad():
         return FastEncoder(enc).eval()

@@ -6,6 +6,11 @@ rest reads them instead of re-running the encoder every epoch: per route
 ``<cache>/<route_key>/features.npy`` (n, N, C) float16 next to a ``meta.json``, keyed by the
 frame store's key, a hash of the encoder's weights and the compute dtype — another encoder, the
 same one after more training, or another dtype gets a cache of its own.
+
+The frames are encoded by the encoder's inference fast path (`vldrive.fast_encoder`, what the
+server runs) by default: the same function up to float rounding, and ×1.3–2.0 faster in bf16 at a
+batch of 64 (bench/feature_cache.py), the largest single step of an LM stage's set-up. Its
+caches are keyed apart from the eager encoder's (``fast=False``), whose bf16 rounding differs.
 """
 from __future__ import annotations
 
@@ -16,6 +21,8 @@ import shutil
 
 import numpy as np
 import torch
+
+from vldrive.fast_encoder import build_fast_encoder
 
 from .frames import FrameStore, _route_key, to_encoder_inputs
 
@@ -33,13 +40,15 @@ def encoder_hash(encoder: torch.nn.Module) -> str:
 @torch.no_grad()
 def build_feature_cache(store: FrameStore, encoder: torch.nn.Module, lut: np.ndarray,
                         out: str | None = None, batch: int = 64, dtype: torch.dtype = torch.float32,
-                        progress: bool = True) -> "FeatureCache":
-    """Encode every frame of ``store`` once with ``encoder`` (eval mode); reuse routes already
-    cached under the same key."""
-    # the compute dtype is part of the key: bf16 and fp32 features differ (~1e-2), and a run
-    # must never read the other's (bf16, the training default, keeps the key it always had)
-    key = f"{store.key}-{encoder_hash(encoder)}" + ("" if dtype == torch.bfloat16 else
-                                                    f"-{str(dtype).removeprefix('torch.')}")
+                        progress: bool = True, fast: bool = True) -> "FeatureCache":
+    """Encode every frame of ``store`` once with ``encoder`` (eval mode; through its fast path
+    unless ``fast=False``); reuse routes already cached under the same key."""
+    # the compute dtype and the path are part of the key: bf16 and fp32 features differ
+    # (~1e-2), so do the eager and the fast path's bf16 roundings, and a run must never read
+    # another's (the eager bf16 cache keeps the key it always had; the hash stays last, where
+    # bench/instruction_probe.py looks for it)
+    key = (f"{store.key}-" + ("fast-" if fast else "") + encoder_hash(encoder)
+           + ("" if dtype == torch.bfloat16 else f"-{str(dtype).removeprefix('torch.')}"))
     out = out or os.path.join(os.path.dirname(store.path), f"features-{key}")
     os.makedirs(out, exist_ok=True)
     was_training = encoder.training
@@ -60,6 +69,8 @@ def build_feature_cache(store: FrameStore, encoder: torch.nn.Module, lut: np.nda
         except ImportError:
             pass
     try:
+        # derived weights of the eval-mode encoder, built once (cheap) and only when needed
+        net = build_fast_encoder(encoder) if (todo and fast) else encoder
         for r in todo:
             i = store.route_no[r.name]
             feats = np.empty((r.n, encoder.cfg.n_tokens, encoder.cfg.d_model), np.float16)
@@ -67,7 +78,7 @@ def build_feature_cache(store: FrameStore, encoder: torch.nn.Module, lut: np.nda
                 items = [(i, f) for f in range(s, min(r.n, s + batch))]
                 x = to_encoder_inputs(store.batch(items), lut)
                 with torch.autocast("cpu", dtype=torch.bfloat16, enabled=dtype == torch.bfloat16):
-                    y = encoder(x)                                      # (b, N, C)
+                    y = net(x)                                          # (b, N, C)
                 feats[s:s + len(items)] = y.float().numpy().astype(np.float16)
                 if bar is not None:
                     bar.update(len(items))
