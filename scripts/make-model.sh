@@ -7,7 +7,9 @@
 # frame store ~5 min, encoder 1200 steps ~37 min, feature cache 13.2 min, LM stage 900 steps
 # 29.4 min: ~95 min — over the 90-minute budget (the recipe before it: ~70 min on 30k frames).
 # The feature cache now encodes through the encoder's fast path: ×1.3–2.0 a frame in three runs
-# of bench/train_encoder_cost.py (~3–6 min of the 13.2), not yet timed in a whole run.
+# of bench/train_encoder_cost.py; a whole fast-path cache build, 89.3k frames of the DAgger
+# aggregate data-7400, took 15.0 min (10.1 ms a frame, against 17.4 for the eager 13.2 min):
+# on these 45.6k frames ~7.7 min, so ~89 min in all (not yet timed as a whole run).
 # (The checkpoint is committed, so `make serve` never waits for this; the 40-minute recipe of
 # the first model, 700 encoder steps on 24k frames, did not learn to keep its lane.)
 # Run it alone: a second busy process makes 2-thread torch collapse (7 s instead of 1 s a step).
