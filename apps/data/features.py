@@ -9,7 +9,7 @@ same one after more training, or another dtype gets a cache of its own.
 
 The frames are encoded by the encoder's inference fast path (`vldrive.fast_encoder`, what the
 server runs) by default: the same function up to float rounding, and ×1.3–2.0 faster in bf16 at a
-batch of 64 (bench/feature_cache.py), the largest single step of an LM stage's set-up. Its
+batch of 64 (bench/train_encoder_cost.py), the largest single step of an LM stage's set-up. Its
 caches are keyed apart from the eager encoder's (``fast=False``), whose bf16 rounding differs.
 """
 from __future__ import annotations
