@@ -101,10 +101,10 @@ def main(argv=None) -> int:
             t0 = time.perf_counter()
             x = f()
             t["inputs"].append((time.perf_counter() - t0) * 1e3 / 64)
-            ye = enc(x)
-            t["eager"].append(wall_ms(lambda: enc(x)) / 64)
-            t["fast"].append(wall_ms(lambda: fast(x)) / 64)
-            diff = max(diff, (fast(x).float() - ye.float()).abs().max().item())
+            out = {}
+            t["eager"].append(wall_ms(lambda: out.update(eager=enc(x))) / 64)
+            t["fast"].append(wall_ms(lambda: out.update(fast=fast(x))) / 64)
+            diff = max(diff, (out["fast"].float() - out["eager"].float()).abs().max().item())
         fl_eager = count_flops(lambda: enc(xs[0]))[0] / 64
         fl_fast = counted_flops(lambda: fast(xs[0])) / 64
     cache = {k: float(np.median(v)) for k, v in t.items()}
