@@ -495,10 +495,42 @@ def test_policy_arguments_are_checked(spec, tmp_path, cli_main, capsys):
     assert not os.listdir(tmp_path)                  # refused before anything is written
     for argv, flag in ((["--takeover-m", "0"], "--takeover-m"),
                        (["--takeover-rad", "-1"], "--takeover-rad"),
-                       (["--policy-checkpoint", str(tmp_path / "none")], "--policy-checkpoint")):
+                       (["--policy-checkpoint", str(tmp_path / "none")], "--policy-checkpoint"),
+                       (["--policy-threads", "0"], "--policy-threads: must be >= 1, got 0")):
         assert cli_main(["collect", "--out", str(tmp_path / "o"), "--scenarios",
                          "highway-follow", *argv]) == 2, argv
         assert flag in capsys.readouterr().err, argv
+
+
+def test_policy_checkpoint_served_in_bf16_drives_and_is_recorded(policy_server, tmp_path,
+                                                                 cli_main):
+    """`--policy-checkpoint … --policy-dtype bf16 --policy-threads 2`: the in-process policy
+    is served so (its engine's model really is bf16) and the route records how."""
+    from apps import evaluate
+    seen = []
+    real = evaluate.InProcessServer.start
+
+    def start(self):
+        srv = real(self)
+        seen.append((self.dtype, self.threads,
+                     srv.engine.model.dtype))
+        return srv
+    name, seed = "highway-follow", 3
+    evaluate.InProcessServer.start = start
+    try:
+        assert cli_main(["collect", "--out", str(tmp_path), "--scenarios", name, "--routes", "1",
+                         "--seed", str(seed), "--max-steps", "12", "--noise", "0", "--quiet",
+                         "--policy-checkpoint", policy_server.checkpoint,
+                         "--policy-dtype", "bf16", "--policy-threads", "2"]) == 0
+    finally:
+        evaluate.InProcessServer.start = real
+    import torch
+    assert seen == [("bf16", 2, torch.bfloat16)]
+    meas = _meas(tmp_path, _route(name, seed))
+    assert len(meas) == 12 and any(f["driver"] == "policy" for f in meas)
+    with open(os.path.join(tmp_path, _route(name, seed), collect_app.ENTRIES_FILE)) as fh:
+        pol = json.load(fh)["settings"]["policy"]
+    assert (pol["dtype"], pol["threads"], pol["checkpoint"]) == ("bf16", 2, "vldrive-tiny")
 
 
 # --- merging datasets by hard links (apps.data.merge) ----------------------------------------

@@ -82,7 +82,9 @@ the expert drives (after at least 5 ticks, until the car is within a fifth of bo
 heading taken along the car's direction of travel: :class:`Takeover`),
 so a route the model would lose goes on and its failure point is labelled, not cut off. Each
 frame records ``driver`` ("policy" / "expert"); the model's ticks are never DART-perturbed.
-A policy run is reproducible where the model's answers are (same checkpoint, dtype, threads).
+A policy run is reproducible where the model's answers are (same checkpoint, dtype, threads):
+``--policy-dtype fp32|bf16`` and ``--policy-threads N`` set how ``--policy-checkpoint`` is
+served, and each route records both (``settings.policy``).
 
 Reproducible: the same command writes byte-identical files (JPEG, npy, JSON), and a route's
 files do not depend on the other routes of the run or on ``--workers``: highway-env's
@@ -745,6 +747,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     pol.add_argument("--policy-url", default=None,
                      help="DAgger: the model behind this running server drives "
                           "(grpc host:port, or http://host:port for REST)")
+    # the served policy only chooses which states are visited (the expert labels every frame),
+    # so bf16's rounding costs the data nothing while its matmuls run 4-6x faster here (AMX)
+    p.add_argument("--policy-dtype", default="fp32", choices=["fp32", "bf16"],
+                   help="DAgger: --policy-checkpoint served in this dtype (default fp32)")
+    p.add_argument("--policy-threads", type=int, default=1,
+                   help="DAgger: torch threads of --policy-checkpoint's engine (default 1)")
     p.add_argument("--takeover-m", type=float, default=TAKEOVER_M,
                    help=f"DAgger: the expert drives while the car is this far off its route "
                         f"(default {TAKEOVER_M:g} m)")
@@ -779,6 +787,7 @@ def run(args) -> int:
     _check(args.max_steps is None or args.max_steps >= 1,
            f"--max-steps: must be >= 1, got {args.max_steps}")
     _check(1 <= args.quality <= 100, f"--quality: must be in [1, 100], got {args.quality}")
+    _check(args.policy_threads >= 1, f"--policy-threads: must be >= 1, got {args.policy_threads}")
     for k in ("takeover_m", "takeover_rad"):
         v = getattr(args, k)
         _check(math.isfinite(v) and v > 0, f"--{k.replace('_', '-')}: must be > 0, got {v}")
@@ -793,7 +802,9 @@ def run(args) -> int:
                 if not os.path.isfile(cfg):
                     raise FileNotFoundError(f"--policy-checkpoint: {cfg} not found")
                 from apps.evaluate import InProcessServer
-                server = InProcessServer(args.policy_checkpoint, "grpc").start()
+                server = InProcessServer(args.policy_checkpoint, "grpc",
+                                         threads=args.policy_threads,
+                                         dtype=args.policy_dtype).start()
                 url = server.url
             transport = "rest" if url.startswith(("http://", "https://")) else "grpc"
             with Client(url, transport=transport) as c:
@@ -802,6 +813,8 @@ def run(args) -> int:
                       "takeover_rad": args.takeover_rad,
                       "checkpoint": os.path.basename(os.path.normpath(args.policy_checkpoint))
                       if args.policy_checkpoint else None}
+            if args.policy_checkpoint:          # how it was served: part of what the data is
+                policy.update(dtype=args.policy_dtype, threads=args.policy_threads)
         # the model's own camera sizes unless --preset / --checkpoint says otherwise
         spec = resolve_sensor_spec(args.preset, args.checkpoint) \
             if policy is None or args.preset or args.checkpoint else served_spec
