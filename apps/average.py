@@ -23,6 +23,7 @@ from __future__ import annotations
 import argparse
 import hashlib
 import json
+from contextlib import ExitStack
 from pathlib import Path
 
 import torch
@@ -53,6 +54,35 @@ def _sha256(path: Path) -> str:
         for chunk in iter(lambda: f.read(1 << 20), b""):
             h.update(chunk)
     return h.hexdigest()
+
+
+def _mean_tensors(src: list[Path], files, w: list[float]) -> dict[str, torch.Tensor]:
+    """The weighted mean of every tensor of the open safetensors ``files`` (one per source)."""
+    keys = sorted(files[0].keys())
+    for d, f in zip(src[1:], files[1:]):
+        other = set(f.keys())
+        if other != set(keys):
+            k = sorted(other.symmetric_difference(keys))[0]
+            raise ValueError(f"weights: key {k!r} is in one of {src[0]}, {d} only")
+    avg: dict[str, torch.Tensor] = {}
+    for k in keys:
+        ts = [f.get_tensor(k) for f in files]
+        for d, t in zip(src[1:], ts[1:]):
+            if t.shape != ts[0].shape or t.dtype != ts[0].dtype:
+                raise ValueError(f"weights: {k!r} is {tuple(t.shape)} {t.dtype} in "
+                                 f"{d}, {tuple(ts[0].shape)} {ts[0].dtype} in {src[0]}")
+        if ts[0].is_floating_point():
+            acc = torch.zeros(ts[0].shape, dtype=torch.float64)
+            for wi, t in zip(w, ts):
+                acc += wi * t.to(torch.float64)
+            avg[k] = acc.to(ts[0].dtype).contiguous()
+        else:
+            for d, t in zip(src[1:], ts[1:]):
+                if not torch.equal(t, ts[0]):
+                    raise ValueError(f"weights: integer tensor {k!r} differs between "
+                                     f"{src[0]} and {d}; it cannot be averaged")
+            avg[k] = ts[0].contiguous()
+    return avg
 
 
 def average_checkpoints(sources: list[str | Path], out: str | Path,
@@ -90,31 +120,10 @@ def average_checkpoints(sources: list[str | Path], out: str | Path,
         if (d / TOKENIZER_FILE).read_bytes() != (src[0] / TOKENIZER_FILE).read_bytes():
             raise ValueError(f"tokenizer: {d} has another tokenizer than {src[0]}")
 
-    files = [safe_open(str(d / WEIGHTS_FILE), framework="pt") for d in src]
-    keys = sorted(files[0].keys())
-    for d, f in zip(src[1:], files[1:]):
-        other = set(f.keys())
-        if other != set(keys):
-            k = sorted(other.symmetric_difference(keys))[0]
-            raise ValueError(f"weights: key {k!r} is in one of {src[0]}, {d} only")
-    avg: dict[str, torch.Tensor] = {}
-    for k in keys:
-        ts = [f.get_tensor(k) for f in files]
-        for d, t in zip(src[1:], ts[1:]):
-            if t.shape != ts[0].shape or t.dtype != ts[0].dtype:
-                raise ValueError(f"weights: {k!r} is {tuple(t.shape)} {t.dtype} in "
-                                 f"{d}, {tuple(ts[0].shape)} {ts[0].dtype} in {src[0]}")
-        if ts[0].is_floating_point():
-            acc = torch.zeros(ts[0].shape, dtype=torch.float64)
-            for wi, t in zip(w, ts):
-                acc += wi * t.to(torch.float64)
-            avg[k] = acc.to(ts[0].dtype).contiguous()
-        else:
-            for d, t in zip(src[1:], ts[1:]):
-                if not torch.equal(t, ts[0]):
-                    raise ValueError(f"weights: integer tensor {k!r} differs between "
-                                     f"{src[0]} and {d}; it cannot be averaged")
-            avg[k] = ts[0].contiguous()
+    with ExitStack() as stack:
+        files = [stack.enter_context(safe_open(str(d / WEIGHTS_FILE), framework="pt"))
+                 for d in src]
+        avg = _mean_tensors(src, files, w)
 
     o = Path(out)
     o.mkdir(parents=True, exist_ok=True)

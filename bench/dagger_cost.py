@@ -60,18 +60,17 @@ def run_config(name: str, policy, a, out: str) -> dict:
     t = time.perf_counter()
     subprocess.run(cmd, cwd=ROOT, env=env, check=True)
     wall = time.perf_counter() - t
-    frames = policy_frames = takeovers = 0
-    ds = []
+    frames = policy_frames = takeovers = routes = 0
     for f in sorted(glob.glob(os.path.join(out, "*", "*", "collect_entries.json"))):
         rec = json.load(open(f))
         frames += int(rec["n_frames"])
         policy_frames += int(rec.get("policy_frames", 0))
         takeovers += int(rec.get("takeovers", 0))
-        ds.append(float(rec["result"]["ds"]))
+        routes += 1
     return {"config": name, "cmd": " ".join(cmd[2:]), "wall_s": round(wall, 2),
             "frames": frames, "ms_per_frame": round(1e3 * wall / max(frames, 1), 2),
             "policy_share": round(policy_frames / max(frames, 1), 3), "takeovers": takeovers,
-            "routes": len(ds)}
+            "routes": routes}
 
 
 def main() -> int:
