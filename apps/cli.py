@@ -162,7 +162,7 @@ def main(argv: list[str] | None = None) -> int:
              "the simulator's expert drives the scenarios; writes an LMDrive-layout dataset"),
             ("train", "apps.train", (), "train VLDrive (joint loss) on LMDrive-layout data"),
             ("average", "apps.average", (),
-             "the mean of several checkpoints' weights (a model soup of training seeds)"),
+             "the (weighted) mean of several checkpoints' weights (a model soup)"),
             ("eval", "apps.evaluate", ("sim",),
              "closed-loop DS / RC / IS per route-length split vs the expert and a floor"),
             ("drive", "apps.drive", ("sim",),

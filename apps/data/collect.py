@@ -748,7 +748,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                      help="DAgger: the model behind this running server drives "
                           "(grpc host:port, or http://host:port for REST)")
     # the served policy only chooses which states are visited (the expert labels every frame),
-    # so bf16's rounding costs the data nothing while its matmuls run 4-6x faster here (AMX)
+    # so bf16's rounding costs the data nothing; measured (bench/dagger_cost.py) it gains only
+    # x1.04 a frame: the policy's ~33 ms a frame are not its matmuls
     p.add_argument("--policy-dtype", default="fp32", choices=["fp32", "bf16"],
                    help="DAgger: --policy-checkpoint served in this dtype (default fp32)")
     p.add_argument("--policy-threads", type=int, default=1,
