@@ -356,9 +356,13 @@ class VLDrive(nn.Module):
         rec = None
         if self.reconstructor is not None and self.training and self.cfg.pruning.enabled:
             rec = self.reconstructor(fv, idx, valid, mask, flat)        # (n, N, C)
+        rows = None
         if sel is not None:        # scatter back to (B·T, …); unconnected frames stay zero
             n_all = B * T
-            fv = fv.new_zeros((n_all,) + fv.shape[1:]).index_put((sel,), fv)
+            # F^v stays compact: the sequences gather frame (b, t) from its row among the
+            # connected ones (rows), so no (B·T, K, H) copy enters the graph
+            rank = (sel.long().cumsum(0) - 1).tolist()
+            rows = [rank[i] if m else -1 for i, m in enumerate(sel.tolist())]
             mask = mask.new_zeros((n_all, N)).index_put((sel,), mask)
             log_probs = log_probs.new_zeros((n_all, N, 2)).index_put((sel,), log_probs)
             if rec is not None:
@@ -366,7 +370,7 @@ class VLDrive(nn.Module):
             it = iter(counts)
             counts = [next(it) if bool(m) else 0 for m in sel.tolist()]
 
-        x, layout, last_pos = self._build_sequences(fv, counts, texts, lm_frames)
+        x, layout, last_pos = self._build_sequences(fv, counts, texts, lm_frames, rows)
         h = self.lm.forward_full(x, layout, window=window, fused=fused)  # (B, L, H)
         gather = last_pos.clamp(min=0)                                  # (B, T)
         h_last = h.gather(1, gather[..., None].expand(-1, -1, h.shape[-1]))  # (B, T, H)
@@ -376,41 +380,52 @@ class VLDrive(nn.Module):
                           None if rec is None else rec.reshape(B, T, N, C),
                           lm_frames if lm_only else None, h_last)
 
-    def _build_sequences(self, fv: torch.Tensor, counts: list[int], texts, lm_frames):
+    def _build_sequences(self, fv: torch.Tensor, counts: list[int], texts, lm_frames,
+                         rows: list[int] | None = None):
         """Lay out text segments and LM frames' visual tokens per clip, in insertion order
-        (a notice goes right before the first frame at or after its arrival)."""
+        (a notice goes right before the first frame at or after its arrival).
+
+        fv (M, K, H) visual tokens; frame (b, t)'s are row ``rows[b·T + t]`` of fv (default
+        b·T + t), its first counts[b·T + t] kept. The sequences are one gather from a table
+        of every visual token, every text token's embedding and a zero row (the padding):
+        slicing fv frame by frame instead gives each slice a backward that writes a gradient
+        the size of the whole of fv (training: ~200 of them a step, a quarter of its time)."""
         B, T = lm_frames.shape
+        M, K, H = fv.shape
         causal = self.cfg.lm.attention == "causal"
         dev = fv.device
-        emb = self.lm.embed_tokens
-        seqs, attrs, lasts = [], [], []
+        lm_host = lm_frames.tolist()
+        ids_all: list[int] = []                     # every text token, in table order
+        n_vis = M * K
+        src_rows, attrs, lasts = [], [], []
         for b in range(B):
-            pieces, a = [], {k: [] for k in ("is_text", "pos", "segment", "arrival", "frame")}
-            last = torch.full((T,), -1, dtype=torch.long)
+            src: list[int] = []                     # table row of each sequence position
+            a = {k: [] for k in ("is_text", "pos", "segment", "arrival", "frame")}
+            last = [-1] * T
             segs = list(texts[b])
-            si, tpos, vpos, fidx, L = 0, 0, 0, 0, 0
+            si, tpos, vpos, fidx = 0, 0, 0, 0
 
             def put_text(si, arrival, ids):
-                nonlocal tpos, L
+                nonlocal tpos
                 n = len(ids)
-                if n:
-                    pieces.append(emb(torch.tensor(ids, dtype=torch.long, device=dev)))
+                src.extend(range(n_vis + len(ids_all), n_vis + len(ids_all) + n))
+                ids_all.extend(ids)
                 a["is_text"] += [True] * n
                 a["pos"] += list(range(tpos, tpos + n))
                 a["segment"] += [si] * n
                 a["arrival"] += [arrival] * n
                 a["frame"] += [-1] * n
                 tpos += n
-                L += n
 
             for t in range(T):
-                if not bool(lm_frames[b, t]):
+                if not lm_host[b][t]:
                     continue
                 while si < len(segs) and segs[si][0] <= t:
                     put_text(si, *segs[si])
                     si += 1
                 n = counts[b * T + t]
-                pieces.append(fv[b * T + t, :n])
+                r = b * T + t if rows is None else rows[b * T + t]
+                src.extend(range(r * K, r * K + n))
                 a["is_text"] += [False] * n
                 a["pos"] += list(range(vpos, vpos + n))
                 a["segment"] += [-1] * n
@@ -418,30 +433,36 @@ class VLDrive(nn.Module):
                 a["frame"] += [fidx] * n
                 vpos += n
                 fidx += 1
-                L += n
-                last[t] = L - 1
+                last[t] = len(src) - 1
             while si < len(segs):
                 put_text(si, *segs[si])
                 si += 1
             if causal:
-                a["pos"] = list(range(L))       # a plain LLaMA: one position sequence
-            seqs.append(torch.cat(pieces, dim=0) if pieces else fv.new_zeros(0, fv.shape[-1]))
+                a["pos"] = list(range(len(src)))   # a plain LLaMA: one position sequence
+            src_rows.append(src)
             attrs.append(a)
             lasts.append(last)
-        Lmax = max(s.shape[0] for s in seqs)
-        H = fv.shape[-1]
-        x = fv.new_zeros(B, Lmax, H)
+        Lmax = max(len(s) for s in src_rows)
+        pad_row = n_vis + len(ids_all)
+        gather = torch.full((B, Lmax), pad_row, dtype=torch.long)
         cols = {k: torch.zeros(B, Lmax, dtype=torch.long) for k in ("pos", "segment", "arrival",
                                                                      "frame")}
         is_text = torch.zeros(B, Lmax, dtype=torch.bool)
         valid = torch.zeros(B, Lmax, dtype=torch.bool)
-        for b, (s, a) in enumerate(zip(seqs, attrs)):
-            n = s.shape[0]
-            x[b, :n] = s
+        for b, (s, a) in enumerate(zip(src_rows, attrs)):
+            n = len(s)
+            gather[b, :n] = torch.tensor(s, dtype=torch.long)
             is_text[b, :n] = torch.tensor(a["is_text"], dtype=torch.bool)
             valid[b, :n] = True
             for k in cols:
                 cols[k][b, :n] = torch.tensor(a[k], dtype=torch.long)
+        # the table: visual tokens, then text embeddings (fp32; cast to fv's dtype below, as
+        # writing them into a tensor of fv's dtype did), then the zero padding row
+        text = self.lm.embed_tokens(torch.tensor(ids_all, dtype=torch.long, device=dev))
+        dt = torch.promote_types(fv.dtype, text.dtype)
+        table = torch.cat([fv.reshape(n_vis, H).to(dt), text.to(dt),
+                           text.new_zeros(1, H, dtype=dt)])              # (n_vis + n_txt + 1, H)
+        x = table[gather.to(dev)].to(fv.dtype)                           # (B, Lmax, H)
         layout = TokenLayout(is_text.to(dev), cols["pos"].to(dev), cols["segment"].to(dev),
                              cols["arrival"].to(dev), cols["frame"].to(dev), valid.to(dev))
-        return x, layout, torch.stack(lasts).to(dev)
+        return x, layout, torch.tensor(lasts, dtype=torch.long).to(dev)
