@@ -10,6 +10,9 @@
 # of bench/train_encoder_cost.py; a whole fast-path cache build, 89.3k frames of the DAgger
 # aggregate data-7400, took 15.0 min (10.1 ms a frame, against 17.4 for the eager 13.2 min):
 # on these 45.6k frames ~7.7 min, so ~89 min in all (not yet timed as a whole run).
+# The LM stage lays out its sequences with one gather since session 35 (bench/train_lm_step.py):
+# this recipe's first 60 steps on this data took 80.8 s against 99.1 s before, byte-identical
+# weights (x1.23; candidate 28's longer clips x1.38), so ~24 min instead of 29.4: ~83 min expected.
 # (The checkpoint is committed, so `make serve` never waits for this; the 40-minute recipe of
 # the first model, 700 encoder steps on 24k frames, did not learn to keep its lane.)
 # Run it alone: a second busy process makes 2-thread torch collapse (7 s instead of 1 s a step).
