@@ -14,8 +14,12 @@ Both: AdamW, linear warm-up then cosine decay to ``min_lr_ratio``, gradient-norm
 optional bf16 autocast, a seed for everything, a validation split by route with open-loop
 metrics (waypoint L1 in metres; end-flag accuracy and the kept-token ratio vs R for ``lm``),
 a progress bar, ``loss.png`` and ``history.json``, a checkpoint every ``--ckpt-every`` steps in
-``OUT/ckpt`` (model + optimizer + sampler RNG, all safetensors/JSON) and ``--resume`` from it,
-and the serving checkpoint ``OUT/model`` at the end (``--export DIR`` copies it there too).
+``OUT/ckpt`` (model + optimizer + sampler RNG, all safetensors/JSON), resumed from when the run
+starts again, and the serving checkpoint ``OUT/model`` at the end (``--export DIR`` copies it
+there too). ``--stop-at N`` stops after step N with that checkpoint written; ``--fork-from
+RUN/ckpt`` continues another run's checkpoint (weights, optimizer, step, schedule) with this
+run's ``--seed`` for every draw after it: forks of one part-trained run, e.g. for a model soup
+(``vldrive average``).
 The frame store (every frame decoded once) is built next to the data on first use.
 
 Threads: training owns the machine: ``--threads`` defaults to every core.
@@ -43,6 +47,13 @@ class TrainConfig:
     stage: str = "lm"                  # "encoder" | "lm"
     preset: str = "vldrive-mini"       # model config when not starting from --init
     init: str | None = None            # checkpoint directory to start from
+    # another run's trainer checkpoint (RUN/ckpt) to continue: its weights, optimizer state,
+    # training-only head, step and history, with the LR schedule of this run's --steps — but
+    # this run's seed for the sampler and torch RNGs from there on (a fork). Several forks of
+    # one part-trained run differ only in their draws after the fork, which is what a model
+    # soup of them needs (runs from different initial LMs do not average: soup3_short.md)
+    fork_from: str | None = None
+    stop_at: int = 0                   # stop after this step, trainer checkpoint written (0: no)
     train_encoder: bool = False        # stage lm: train the encoder too (no feature cache)
     # stage lm: the feature cache encodes through the encoder's inference fast path (what the
     # server runs; ×1.3–2.0 a frame); --no-fast-features the eager encoder, as every run before
@@ -141,6 +152,24 @@ class TrainConfig:
             raise ValueError(f"val_fraction: must be in [0, 1), got {self.val_fraction}")
         if self.lr <= 0:
             raise ValueError(f"lr: must be > 0, got {self.lr}")
+        if self.stop_at < 0:
+            raise ValueError(f"stop_at: must be >= 0, got {self.stop_at}")
+        if self.fork_from:
+            if self.init:
+                raise ValueError("fork_from: the fork's weights are its parent's; do not give "
+                                 "init as well")
+            meta = os.path.join(self.fork_from, "trainer.json")
+            if not os.path.isfile(meta):
+                raise ValueError(f"fork_from: {self.fork_from} is not a trainer checkpoint "
+                                 "(no trainer.json; a run's OUT/ckpt is one)")
+            with open(meta) as f:
+                parent = json.load(f)
+            if parent["config"].get("stage") != self.stage:
+                raise ValueError(f"fork_from: the checkpoint is of stage "
+                                 f"{parent['config'].get('stage')!r}, this run is {self.stage!r}")
+            if int(parent["step"]) >= self.steps:
+                raise ValueError(f"fork_from: the checkpoint is at step {parent['step']}, "
+                                 f"nothing left to train with steps {self.steps}")
         parse_sample_weights(self.sample_weights)
         try:
             re.compile(self.routes)
@@ -299,6 +328,8 @@ def _save_trainer(path: str, model, head, opt, step: int, rng, history: dict, c:
 
 
 def _load_trainer(path: str, model, head, opt, rng) -> tuple[int, dict]:
+    """Optimizer state, training-only head, step and history from ``path``; the sampler's and
+    torch's RNG states too unless ``rng`` is None (a fork keeps its own)."""
     import torch
     from safetensors.torch import load_file
     t = load_file(os.path.join(path, "trainer.safetensors"))
@@ -312,10 +343,14 @@ def _load_trainer(path: str, model, head, opt, rng) -> tuple[int, dict]:
                 opt.state[p] = {"step": t[f"step/{n}"].reshape(()).clone(),
                                 "exp_avg": t[f"exp_avg/{n}"].clone(),
                                 "exp_avg_sq": t[f"exp_avg_sq/{n}"].clone()}
-    if head is not None:
-        head.load_state_dict({k[5:]: v for k, v in t.items() if k.startswith("head/")})
-    torch.set_rng_state(t["torch_rng"])
-    rng.bit_generator.state = meta["numpy_rng"]
+    head_state = {k[5:]: v for k, v in t.items() if k.startswith("head/")}
+    if head is not None and head_state:
+        head.load_state_dict(head_state)
+    elif head is not None:           # a fork whose parent trained without the head
+        print(f"[train] {path} holds no training-only head: it starts fresh", file=sys.stderr)
+    if rng is not None:
+        torch.set_rng_state(t["torch_rng"])
+        rng.bit_generator.state = meta["numpy_rng"]
     return int(meta["step"]), meta["history"]
 
 
@@ -441,9 +476,12 @@ def train(c: TrainConfig, progress: bool = True, stop_at: int | None = None) -> 
     os.makedirs(c.out, exist_ok=True)
     ckpt_dir = os.path.join(c.out, "ckpt")
     resume = os.path.isfile(os.path.join(ckpt_dir, "trainer.json"))
+    # a fork that has written its own checkpoint resumes from that, as any run does
+    fork = c.fork_from if (c.fork_from and not resume) else None
+    stop_at = stop_at or c.stop_at or None
 
     # model
-    start_from = ckpt_dir if resume else c.init
+    start_from = ckpt_dir if resume else (fork or c.init)
     if start_from:
         with open(os.path.join(start_from, "config.json")) as f:
             has_rec = bool(json.load(f).get("has_training_branch"))
@@ -681,6 +719,10 @@ def train(c: TrainConfig, progress: bool = True, stop_at: int | None = None) -> 
     if resume:
         step, history = _load_trainer(ckpt_dir, model, head, opt, rng)
         print(f"[train] resumed from {ckpt_dir} at step {step}", file=sys.stderr)
+    elif fork:
+        # the RNGs stay as this run's seed left them: the draws from here on are the fork's own
+        step, history = _load_trainer(fork, model, head, opt, rng=None)
+        print(f"[train] forked from {fork} at step {step}, seed {c.seed}", file=sys.stderr)
 
     def checkpoint(path, final=False):
         tmp = path + ".tmp"

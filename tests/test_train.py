@@ -163,6 +163,76 @@ def test_lm_stage_lowers_loss_writes_loadable_checkpoint_and_resumes(root, tmp_p
                                rtol=1e-3, atol=1e-5)
 
 
+def test_lm_stage_fork_continues_the_parent_with_its_own_draws(root, tmp_path):
+    """``fork_from``: another run's step-10 trainer checkpoint continued to step 20 — its
+    weights, optimizer, step, history and LR schedule, with this run's seed for every draw
+    after it. Forks with one seed are identical (one of them stopped at 15 and resumed from its
+    own checkpoint); with another seed they differ; the parent's checkpoint is left as it was."""
+    from safetensors.torch import load_file
+    enc = train(_tc(root, tmp_path / "enc", "tiny-encoder", steps=4), progress=False)
+    parent = tmp_path / "parent"
+    train(_tc(root, parent, "tiny-lm", init=enc["out"], stop_at=10), progress=False)
+    ck = parent / "ckpt"
+    assert not (parent / "model").exists()            # stopped: no serving checkpoint yet
+    before = {f.name: f.read_bytes() for f in ck.iterdir()}
+    meta = json.loads((ck / "trainer.json").read_text())
+    assert meta["step"] == 10
+    straight = tmp_path / "straight"                  # the parent run left to go on
+    train(_tc(root, straight, "tiny-lm", init=enc["out"]), progress=False)
+    h_s = json.loads((straight / "history.json").read_text())["train"]
+    hist, weights = {}, {}
+    for name, seed, stop in (("a", 5, 0), ("b", 5, 15), ("c", 6, 0)):
+        out = tmp_path / name
+        train(_tc(root, out, "tiny-lm", fork_from=str(ck), seed=seed, stop_at=stop),
+              progress=False)
+        if stop:
+            assert json.loads((out / "ckpt" / "trainer.json").read_text())["step"] == stop
+            train(_tc(root, out, "tiny-lm", fork_from=str(ck), seed=seed), progress=False)
+        hist[name] = json.loads((out / "history.json").read_text())["train"]
+        weights[name] = load_file(str(out / "model" / "model.safetensors"))
+    assert {f.name: f.read_bytes() for f in ck.iterdir()} == before
+    for name, h in hist.items():
+        assert [r["step"] for r in h] == list(range(1, 21)), name
+        assert h[:10] == meta["history"]["train"], name          # the parent's first 10 steps
+        assert [r["lr"] for r in h] == [r["lr"] for r in h_s], name   # the parent's schedule
+        assert h[10]["loss"] != h_s[10]["loss"], name             # but the fork's own draws
+    # resuming repeats a run up to float rounding (as test_lm_stage_…_and_resumes allows)
+    loss = {n: np.array([r["loss"] for r in h]) for n, h in hist.items()}
+    np.testing.assert_allclose(loss["a"], loss["b"], rtol=1e-3, atol=1e-5)
+
+    def gap(x, y):
+        return max((x[k].double() - y[k].double()).abs().max().item() for k in x)
+    assert gap(weights["a"], weights["c"]) > 10 * gap(weights["a"], weights["b"])
+    assert np.abs(loss["a"][10:] - loss["c"][10:]).max() > 10 * (
+        np.abs(loss["a"] - loss["b"]).max() + 1e-6)
+    # the forks average into one model (vldrive average checks they share one config)
+    from apps.average import average_checkpoints
+    average_checkpoints([str(tmp_path / n / "model") for n in "ac"], str(tmp_path / "soup"))
+    soup = load_file(str(tmp_path / "soup" / "model.safetensors"))
+    k = next(k for k in soup if soup[k].is_floating_point() and
+             not torch.equal(weights["a"][k], weights["c"][k]))
+    torch.testing.assert_close(soup[k], (weights["a"][k].double() + weights["c"][k].double())
+                               .div(2).to(soup[k].dtype))
+
+
+def test_fork_from_refuses_what_it_cannot_continue(root, tmp_path):
+    enc = train(_tc(root, tmp_path / "enc", "tiny-encoder", steps=4, stop_at=2), progress=False)
+    ck = tmp_path / "enc" / "ckpt"
+    with pytest.raises(ValueError, match="^fork_from: the fork's weights are its parent's"):
+        _tc(root, tmp_path / "f", "tiny-encoder", fork_from=str(ck), init=str(ck)).validate()
+    with pytest.raises(ValueError, match=r"^fork_from: .* is not a trainer checkpoint"):
+        _tc(root, tmp_path / "f", "tiny-encoder", fork_from=str(tmp_path)).validate()
+    with pytest.raises(ValueError, match="^fork_from: the checkpoint is of stage 'encoder', "
+                                         "this run is 'lm'"):
+        _tc(root, tmp_path / "f", "tiny-lm", fork_from=str(ck)).validate()
+    with pytest.raises(ValueError, match="^fork_from: the checkpoint is at step 2, nothing "
+                                         "left to train with steps 2"):
+        _tc(root, tmp_path / "f", "tiny-encoder", fork_from=str(ck), steps=2).validate()
+    with pytest.raises(ValueError, match="^stop_at: must be >= 0, got -1"):
+        _tc(root, tmp_path / "f", "tiny-encoder", stop_at=-1).validate()
+    assert enc["interrupted"] and not (tmp_path / "f").exists()
+
+
 def test_bad_config_names_the_field(root, tmp_path):
     with pytest.raises(ValueError, match="^stage: must be"):
         TrainConfig(data=str(root), stage="both").validate()
