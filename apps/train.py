@@ -851,6 +851,12 @@ def config_from_args(args) -> TrainConfig:
 
 def run(args) -> int:
     c = config_from_args(args)
+    # this process trains and ends: keep freed tensors' memory in the heap (no mmap / page
+    # faults per big tensor; bench/results/malloc.md: ×1.04–1.05 a step). Here, not in train():
+    # a library caller (the tests) keeps its allocator as it is
+    from vldrive.malloc import keep_freed_memory, state
+    keep_freed_memory()
+    print(f"[train] malloc: {state()}", file=sys.stderr, flush=True)
     res = train(c, progress=not args.no_progress)
     if args.export:
         if os.path.isdir(args.export):
