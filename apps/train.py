@@ -19,7 +19,8 @@ starts again, and the serving checkpoint ``OUT/model`` at the end (``--export DI
 there too). ``--stop-at N`` stops after step N with that checkpoint written; ``--fork-from
 RUN/ckpt`` continues another run's checkpoint (weights, optimizer, step, schedule) with this
 run's ``--seed`` for every draw after it: forks of one part-trained run, e.g. for a model soup
-(``vldrive average``).
+(``vldrive average``). ``--ema DECAY`` keeps an exponential moving average of the trained
+weights (``apps.ema``): ``OUT/model`` is then the average, ``OUT/model-raw`` the weights as trained.
 The frame store (every frame decoded once) is built next to the data on first use.
 
 Threads: training owns the machine: ``--threads`` defaults to every core.
@@ -54,6 +55,12 @@ class TrainConfig:
     # soup of them needs (runs from different initial LMs do not average: soup3_short.md)
     fork_from: str | None = None
     stop_at: int = 0                   # stop after this step, trainer checkpoint written (0: no)
+    # decay of an exponential moving average of the trained weights (apps.ema; 0: none). With
+    # it OUT/model holds the average and OUT/model-raw the weights as trained, validation
+    # reports both, and the trainer checkpoint keeps the average (a resumed or forked run
+    # without one starts it from its weights there). The trained weights are those of the
+    # same run without it, bit for bit
+    ema: float = 0.0
     train_encoder: bool = False        # stage lm: train the encoder too (no feature cache)
     # stage lm: the feature cache encodes through the encoder's inference fast path (what the
     # server runs; ×1.3–2.0 a frame); --no-fast-features the eager encoder, as every run before
@@ -154,6 +161,8 @@ class TrainConfig:
             raise ValueError(f"lr: must be > 0, got {self.lr}")
         if self.stop_at < 0:
             raise ValueError(f"stop_at: must be >= 0, got {self.stop_at}")
+        if not 0.0 <= self.ema < 1.0:
+            raise ValueError(f"ema: must be in [0, 1) (0: no average), got {self.ema}")
         if self.fork_from:
             if self.init:
                 raise ValueError("fork_from: the fork's weights are its parent's; do not give "
@@ -303,7 +312,8 @@ def _lr_at(step: int, c: TrainConfig) -> float:
 
 # --- optimizer / RNG state without pickle ----------------------------------------------------
 
-def _save_trainer(path: str, model, head, opt, step: int, rng, history: dict, c: TrainConfig):
+def _save_trainer(path: str, model, head, opt, step: int, rng, history: dict, c: TrainConfig,
+                  ema=None):
     import torch
     from safetensors.torch import save_file
     names = {id(p): n for n, p in _named_params(model, head)}
@@ -320,11 +330,14 @@ def _save_trainer(path: str, model, head, opt, step: int, rng, history: dict, c:
     if head is not None:
         for k, v in head.state_dict().items():
             tensors[f"head/{k}"] = v.contiguous()
+    if ema is not None:
+        tensors.update(ema.state_tensors())
     tensors["torch_rng"] = torch.get_rng_state()
     save_file(tensors, os.path.join(path, "trainer.safetensors"))
     with open(os.path.join(path, "trainer.json"), "w") as f:
         json.dump({"step": step, "config": dataclasses.asdict(c),
-                   "numpy_rng": rng.bit_generator.state, "history": history}, f)
+                   "numpy_rng": rng.bit_generator.state, "history": history,
+                   "ema": ema.state_meta() if ema is not None else None}, f)
 
 
 def _load_trainer(path: str, model, head, opt, rng) -> tuple[int, dict]:
@@ -352,6 +365,19 @@ def _load_trainer(path: str, model, head, opt, rng) -> tuple[int, dict]:
         torch.set_rng_state(t["torch_rng"])
         rng.bit_generator.state = meta["numpy_rng"]
     return int(meta["step"]), meta["history"]
+
+
+def _load_ema(path: str | None, model, decay: float):
+    """The weight average a trainer checkpoint holds, or a fresh one from the weights now."""
+    from .ema import WeightAverage
+    named = [(n, p) for n, p in model.named_parameters()]
+    if not path:
+        return WeightAverage(named, decay)
+    from safetensors.torch import load_file
+    with open(os.path.join(path, "trainer.json")) as f:
+        meta = json.load(f).get("ema")
+    t = load_file(os.path.join(path, "trainer.safetensors"))
+    return WeightAverage.from_state(named, decay, t, meta)
 
 
 def _named_params(model, head):
@@ -723,6 +749,11 @@ def train(c: TrainConfig, progress: bool = True, stop_at: int | None = None) -> 
         # the RNGs stay as this run's seed left them: the draws from here on are the fork's own
         step, history = _load_trainer(fork, model, head, opt, rng=None)
         print(f"[train] forked from {fork} at step {step}, seed {c.seed}", file=sys.stderr)
+    ema = None
+    if c.ema:
+        ema = _load_ema(ckpt_dir if resume else fork, model, c.ema)
+        print(f"[train] weight average: decay {c.ema}, {ema.updates} updates so far",
+              file=sys.stderr)
 
     def checkpoint(path, final=False):
         tmp = path + ".tmp"
@@ -730,9 +761,14 @@ def train(c: TrainConfig, progress: bool = True, stop_at: int | None = None) -> 
             shutil.rmtree(tmp)
         meta = {"train": dataclasses.asdict(c), "step": step,
                 "val": history["val"][-1] if history["val"] else None}
-        save_checkpoint(model, tmp, tok, include_training=not final, metadata=meta)
+        if final and ema is not None:
+            meta["weights"] = {"ema_decay": ema.decay, "ema_updates": ema.updates}
+            with ema.swapped_in():
+                save_checkpoint(model, tmp, tok, include_training=False, metadata=meta)
+        else:
+            save_checkpoint(model, tmp, tok, include_training=not final, metadata=meta)
         if not final:
-            _save_trainer(tmp, model, head, opt, step, rng, history, c)
+            _save_trainer(tmp, model, head, opt, step, rng, history, c, ema)
         if os.path.isdir(path):
             shutil.rmtree(path)
         os.replace(tmp, path)
@@ -754,6 +790,8 @@ def train(c: TrainConfig, progress: bool = True, stop_at: int | None = None) -> 
         loss.backward()
         gnorm = float(torch.nn.utils.clip_grad_norm_(params, c.grad_clip))
         opt.step()
+        if ema is not None:
+            ema.update()
         step += 1
         rec = {"step": step, "loss": float(loss.detach()), "lr": lr, "grad_norm": gnorm, **parts}
         history["train"].append(rec)
@@ -762,10 +800,16 @@ def train(c: TrainConfig, progress: bool = True, stop_at: int | None = None) -> 
             bar.set_postfix(loss=f"{rec['loss']:.3f}")
         if step % c.val_every == 0 or step == c.steps:
             v = {"step": step, **validate()}
+            if ema is not None:
+                with ema.swapped_in():
+                    v["ema"] = validate()
             history["val"].append(v)
             print(f"[train] step {step} val " + " ".join(
                 f"{k}={x:.4f}" if isinstance(x, float) else f"{k}={x}" for k, x in v.items()
-                if k != "step"), file=sys.stderr, flush=True)
+                if k not in ("step", "ema")), file=sys.stderr, flush=True)
+            if ema is not None:
+                print(f"[train] step {step} val (average) waypoint_l1="
+                      f"{v['ema']['waypoint_l1']:.4f}", file=sys.stderr, flush=True)
         if step % c.ckpt_every == 0 or step == c.steps or step == stop_at:
             checkpoint(ckpt_dir)
         if step == stop_at:
@@ -773,6 +817,11 @@ def train(c: TrainConfig, progress: bool = True, stop_at: int | None = None) -> 
     if bar is not None:
         bar.close()
     final = os.path.join(c.out, "model")
+    if ema is not None:
+        raw = os.path.join(c.out, "model-raw")
+        ema_now, ema = ema, None          # the weights as trained, then the average
+        checkpoint(raw, final=True)
+        ema = ema_now
     checkpoint(final, final=True)
     with open(os.path.join(c.out, "history.json"), "w") as f:
         json.dump(history, f)
@@ -781,6 +830,7 @@ def train(c: TrainConfig, progress: bool = True, stop_at: int | None = None) -> 
             "val": history["val"][-1] if history["val"] else None,
             "routes": {"train": len(train_routes), "val": len(val_routes)},
             "mix_share": mix_share,
+            **({"raw": os.path.join(c.out, "model-raw")} if ema is not None else {}),
             "train_loss_first": history["train"][0]["loss"] if history["train"] else None,
             "train_loss_last": history["train"][-1]["loss"] if history["train"] else None}
 
@@ -806,6 +856,10 @@ def _plot(history: dict, path: str, stage: str) -> None:
     if history["val"]:
         ax.plot([v["step"] for v in history["val"]], [v["waypoint_l1"] for v in history["val"]],
                 "o-", label="val waypoint L1 (m)")
+        avg = [v for v in history["val"] if "ema" in v]
+        if avg:
+            ax.plot([v["step"] for v in avg], [v["ema"]["waypoint_l1"] for v in avg],
+                    "s--", label="val waypoint L1, weight average (m)")
     ax.set_xlabel("step")
     ax.set_yscale("log")
     ax.set_title(f"vldrive train --stage {stage}")

@@ -215,6 +215,89 @@ def test_lm_stage_fork_continues_the_parent_with_its_own_draws(root, tmp_path):
                                .div(2).to(soup[k].dtype))
 
 
+def test_weight_average_follows_its_formula_against_a_float64_reference():
+    """``apps.ema.WeightAverage``: shadow_{n+1} = d_n·shadow_n + (1 − d_n)·w, with
+    d_n = min(decay, (1 + n) / (10 + n)), from the weights it started with; frozen and
+    non-float parameters are not averaged; ``swapped_in`` restores the weights exactly."""
+    from apps.ema import WeightAverage
+    torch.manual_seed(0)
+    lin = torch.nn.Linear(5, 3)
+    frozen = torch.nn.Parameter(torch.randn(4), requires_grad=False)
+    named = list(lin.named_parameters()) + [("frozen", frozen)]
+    avg = WeightAverage(named, 0.95)
+    assert set(avg.shadow) == {"weight", "bias"}
+    ref = {n: p.detach().double().clone() for n, p in lin.named_parameters()}
+    for n in range(40):
+        with torch.no_grad():
+            for p in lin.parameters():
+                p.add_(torch.randn_like(p))
+        d = min(0.95, (1 + n) / (10 + n))
+        assert avg.rate() == d
+        avg.update()
+        for k, p in lin.named_parameters():
+            ref[k] = d * ref[k] + (1 - d) * p.detach().double()
+    for k in ref:
+        torch.testing.assert_close(avg.shadow[k].double(), ref[k], rtol=1e-5, atol=1e-5)
+    trained = {k: p.detach().clone() for k, p in lin.named_parameters()}
+    with avg.swapped_in():
+        assert torch.equal(lin.weight, avg.shadow["weight"])
+    assert all(torch.equal(p, trained[k]) for k, p in lin.named_parameters())
+    # saved and loaded through safetensors-shaped tensors and JSON
+    back = WeightAverage.from_state(named, 0.95, avg.state_tensors(), avg.state_meta())
+    assert back.updates == 40 and all(torch.equal(back.shadow[k], avg.shadow[k]) for k in ref)
+    with pytest.raises(ValueError, match="^ema: the saved average lacks 1 trained"):
+        WeightAverage(named, 0.95, shadow={"weight": avg.shadow["weight"]})
+    with pytest.raises(ValueError, match=r"^ema: the decay must be in \(0, 1\), got 1.0"):
+        WeightAverage(named, 1.0)
+
+
+def test_lm_stage_weight_average_leaves_the_training_as_it_was(root, tmp_path):
+    """``ema``: the weights trained are those of the same run without it (bit for bit, and
+    every step's loss); OUT/model is the average, OUT/model-raw the trained weights;
+    validation reports both; a run stopped and resumed carries the average on, and its
+    last update is the formula applied to the checkpoint's average and the final weights."""
+    from safetensors.torch import load_file
+    enc = train(_tc(root, tmp_path / "enc", "tiny-encoder", steps=4), progress=False)
+    plain = train(_tc(root, tmp_path / "plain", "tiny-lm", init=enc["out"]), progress=False)
+    avg = train(_tc(root, tmp_path / "avg", "tiny-lm", init=enc["out"], ema=0.9),
+                progress=False)
+    assert "raw" not in plain and avg["raw"] == str(tmp_path / "avg" / "model-raw")
+    w_plain = load_file(str(tmp_path / "plain" / "model" / "model.safetensors"))
+    w_raw = load_file(str(tmp_path / "avg" / "model-raw" / "model.safetensors"))
+    w_avg = load_file(str(tmp_path / "avg" / "model" / "model.safetensors"))
+    assert w_raw.keys() == w_plain.keys() == w_avg.keys()
+    assert all(torch.equal(w_raw[k], w_plain[k]) for k in w_plain)
+    h_plain = json.loads((tmp_path / "plain" / "history.json").read_text())
+    h_avg = json.loads((tmp_path / "avg" / "history.json").read_text())
+    assert [r["loss"] for r in h_avg["train"]] == [r["loss"] for r in h_plain["train"]]
+    # trained (LM-side) weights are averaged, the frozen encoder is the same in both
+    moved = [k for k in w_avg if not torch.equal(w_avg[k], w_raw[k])]
+    assert moved and not any(k.startswith("encoder.") for k in moved)
+    for v, vp in zip(h_avg["val"], h_plain["val"]):
+        assert {k: x for k, x in v.items() if k != "ema"} == vp
+        assert v["ema"]["waypoint_l1"] != v["waypoint_l1"]
+    meta = json.loads((tmp_path / "avg" / "model" / "config.json").read_text())
+    assert json.dumps(meta).count('"ema_updates": 20') == 1
+    assert load_checkpoint(str(tmp_path / "avg" / "model"))[0] is not None   # it serves
+    # stopped at 19 and resumed: the checkpoint carries the average, updated once more
+    out = tmp_path / "resumed"
+    train(_tc(root, out, "tiny-lm", init=enc["out"], ema=0.9, stop_at=19), progress=False)
+    ck = out / "ckpt"
+    assert json.loads((ck / "trainer.json").read_text())["ema"] == {"decay": 0.9, "updates": 19}
+    shadow = {k[4:]: v for k, v in load_file(str(ck / "trainer.safetensors")).items()
+              if k.startswith("ema/")}
+    train(_tc(root, out, "tiny-lm", init=enc["out"], ema=0.9), progress=False)
+    r_raw = load_file(str(out / "model-raw" / "model.safetensors"))
+    r_avg = load_file(str(out / "model" / "model.safetensors"))
+    d = min(0.9, 20 / 29)
+    # the reconstruction branch trains (and is averaged) but is not served
+    assert {k for k in shadow if k not in r_avg} and all(
+        k.startswith("reconstructor.") for k in shadow if k not in r_avg)
+    for k, s in ((k, s) for k, s in shadow.items() if k in r_avg):
+        torch.testing.assert_close(r_avg[k].float(), (d * s + (1 - d) * r_raw[k].float()),
+                                   rtol=1e-6, atol=1e-6)
+
+
 def test_fork_from_refuses_what_it_cannot_continue(root, tmp_path):
     enc = train(_tc(root, tmp_path / "enc", "tiny-encoder", steps=4, stop_at=2), progress=False)
     ck = tmp_path / "enc" / "ckpt"
@@ -230,6 +313,8 @@ def test_fork_from_refuses_what_it_cannot_continue(root, tmp_path):
         _tc(root, tmp_path / "f", "tiny-encoder", fork_from=str(ck), steps=2).validate()
     with pytest.raises(ValueError, match="^stop_at: must be >= 0, got -1"):
         _tc(root, tmp_path / "f", "tiny-encoder", stop_at=-1).validate()
+    with pytest.raises(ValueError, match=r"^ema: must be in \[0, 1\) \(0: no average\), got 1.0"):
+        _tc(root, tmp_path / "f", "tiny-encoder", ema=1.0).validate()
     assert enc["interrupted"] and not (tmp_path / "f").exists()
 
 
