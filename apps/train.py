@@ -73,7 +73,11 @@ class TrainConfig:
     warmup: int = 50
     weight_decay: float = 0.01
     grad_clip: float = 1.0
-    bf16: bool = True                  # autocast matmuls/convs to bf16 (4–6× faster here)
+    # autocast matmuls/convs to bf16. None: where this CPU computes bf16 natively (AMX,
+    # AVX512-BF16: 4–6× faster than fp32), fp32 where it does not (AVX2 only: bf16 is emulated
+    # there, ~90× slower; vldrive.precision). validate() settles it, so trainer.json and the
+    # exported metadata say which one ran
+    bf16: bool | None = None
     seed: int = 0
     val_fraction: float = 0.1          # routes held out for validation (by name hash)
     val_every: int = 200
@@ -179,6 +183,9 @@ class TrainConfig:
             if int(parent["step"]) >= self.steps:
                 raise ValueError(f"fork_from: the checkpoint is at step {parent['step']}, "
                                  f"nothing left to train with steps {self.steps}")
+        if self.bf16 is None:
+            from vldrive.precision import native_bf16
+            self.bf16 = native_bf16()
         parse_sample_weights(self.sample_weights)
         try:
             re.compile(self.routes)
@@ -497,6 +504,9 @@ def train(c: TrainConfig, progress: bool = True, stop_at: int | None = None) -> 
 
     c.validate()
     torch.set_num_threads(c.threads or os.cpu_count() or 1)
+    from vldrive.precision import describe
+    print(f"[train] compute: {'bf16 autocast' if c.bf16 else 'fp32'} ({describe()})",
+          file=sys.stderr, flush=True)
     torch.manual_seed(c.seed)
     rng = np.random.default_rng(c.seed)
     os.makedirs(c.out, exist_ok=True)
@@ -880,7 +890,7 @@ def add_arguments(p) -> None:
         if f.name in ("data", "out"):
             continue
         flag = "--" + f.name.replace("_", "-")
-        if f.type in ("bool", bool):
+        if f.type in ("bool", bool, "bool | None"):
             p.add_argument(flag, action=__import__("argparse").BooleanOptionalAction,
                            default=None)
         else:

@@ -18,6 +18,9 @@
 # Run it alone: a second busy process makes 2-thread torch collapse (7 s instead of 1 s a step).
 #   MODEL_WORK   where the data and the runs go (default .cache/model; ~4 GB)
 #   MODEL_OUT    the checkpoint directory written at the end (default checkpoints/vldrive-mini)
+#   LM_ARGS      extra flags for the LM stage, for experiments on the recipe (default none: the
+#                recipe as it is), e.g. LM_ARGS='--ema 0.995' (OUT/model the average of the
+#                weights, WORK/lm/model-raw as trained: one run gives both)
 set -euo pipefail
 cd "$(dirname "$0")/.."
 PY=${PY:-.venv/bin/python}
@@ -26,6 +29,7 @@ OUT=${MODEL_OUT:-checkpoints/vldrive-mini}
 DATA="$WORK/data"
 export OMP_WAIT_POLICY=PASSIVE
 start=$(date +%s)
+stage() { echo "[make-model] $1 done at $(( $(date +%s) - start )) s"; }
 
 # 1. data: route seeds 0… (evaluation uses seeds >= 100000), DART-style steering noise.
 # 20 routes per roundabout exit (8 left exits 2 / 3 never taken: the model left at exit 1),
@@ -37,13 +41,15 @@ for spec in intersection:30 roundabout:20 highway:4 racetrack:8; do
 done
 "$PY" -m apps.cli collect --out "$DATA" --scenarios highway-follow,racetrack-follow --routes 3 \
     --seed 5000 --route-m 600 --noise 1.5 --workers 2 --preset vldrive-mini
+stage collect
 
 # 2. encoder pre-training (per frame, command-conditioned waypoints), seed 0
 "$PY" -m apps.cli train --recipe mini-encoder --data "$DATA" --out "$WORK/encoder" --seed 0
+stage encoder
 
 # 3. CCDP + MEFA + LM + heads on clips, frozen encoder through the feature cache, seed 0
 "$PY" -m apps.cli train --recipe mini-lm --data "$DATA" --out "$WORK/lm" --seed 0 \
-    --init "$WORK/encoder/model" --export "$OUT"
+    --init "$WORK/encoder/model" --export "$OUT" ${LM_ARGS:-}
 
 cp "$WORK/lm/loss.png" "$OUT/loss-lm.png" 2>/dev/null || true
 cp "$WORK/encoder/loss.png" "$OUT/loss-encoder.png" 2>/dev/null || true

@@ -14,6 +14,7 @@ import torch
 import uvicorn
 
 from vldrive.checkpoint import load_checkpoint, parse_dtype
+from vldrive.precision import describe, native_bf16
 from vldrive.config import VLDriveConfig
 from vldrive.model import VLDrive
 from vldrive.tokenizer import default_tokenizer
@@ -51,6 +52,10 @@ def _load(s: ServerSettings, ckpt: str | None):
         tok = default_tokenizer()
         log.warning("no checkpoint: %s with RANDOM weights (seed %d); `make model` builds the "
                     "default model", s.preset, s.seed)
+    if parse_dtype(s.dtype) == torch.bfloat16 and not native_bf16():
+        # emulated bf16 is ~90x slower than fp32 on such a CPU (vldrive.precision)
+        log.warning("dtype bf16 on a CPU without bf16 arithmetic (%s): expect steps far "
+                    "slower than --dtype fp32", describe())
     if s.fast_encoder:
         model.use_fast_encoder()
     return model, tok

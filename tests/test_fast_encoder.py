@@ -95,7 +95,14 @@ def test_fast_encoder_equals_eager(preset, packed, monkeypatch):
     assert (out - ref).abs().max().item() <= 1e-4 * max(1.0, ref.abs().max().item())
 
 
-def test_fast_encoder_bf16_within_bf16_tolerance():
+@pytest.mark.parametrize("packed", [True, False])
+def test_fast_encoder_bf16_within_bf16_tolerance(packed, monkeypatch):
+    import vldrive.fast_encoder as fe
+    if packed and not fe.packed_path(torch.bfloat16):
+        pytest.skip("this CPU has no bf16 arithmetic: oneDNN refuses bf16 convolutions here")
+    if not packed:              # the plain-conv path CPUs without bf16 arithmetic take
+        monkeypatch.setattr(fe, "native_bf16", lambda: False)
+        assert not fe.packed_path(torch.bfloat16)
     cfg = VLDriveConfig.from_name("vldrive-mini").encoder
     enc = _encoder(cfg)
     x = synthetic_sensors(cfg, 2, generator=torch.Generator().manual_seed(3), points=3000)

@@ -318,6 +318,30 @@ def test_fork_from_refuses_what_it_cannot_continue(root, tmp_path):
     assert enc["interrupted"] and not (tmp_path / "f").exists()
 
 
+def test_bf16_by_default_only_where_the_cpu_computes_it(root, tmp_path, monkeypatch):
+    """Unset, the autocast follows the CPU (bf16 emulated on AVX2-only CPUs is ~90x slower
+    than fp32); --bf16 / --no-bf16 win either way, and the config records what ran."""
+    import argparse
+
+    import vldrive.precision as precision
+    from apps.train import add_arguments, config_from_args
+
+    p = argparse.ArgumentParser()
+    add_arguments(p)
+
+    def cfg_of(*flags):
+        return config_from_args(p.parse_args(["--data", str(root), "--out", str(tmp_path),
+                                              "--recipe", "tiny-lm", *flags]))
+
+    for native in (True, False):
+        monkeypatch.setattr(precision, "native_bf16", lambda: native)
+        assert TrainConfig(data=str(root)).validate().bf16 is native
+        assert cfg_of().bf16 is native
+        assert cfg_of("--bf16").bf16 is True
+        assert cfg_of("--no-bf16").bf16 is False
+    assert TrainConfig(data=str(root)).bf16 is None      # settled by validate(), not before
+
+
 def test_bad_config_names_the_field(root, tmp_path):
     with pytest.raises(ValueError, match="^stage: must be"):
         TrainConfig(data=str(root), stage="both").validate()

@@ -36,6 +36,7 @@ from torch import Tensor, nn
 
 from . import pillars_kernel
 from .encoder import LMDriveEncoder, LidarModel, PointPillarNet, ResNetD
+from .precision import native_bf16, native_fp16
 
 __all__ = ["FastEncoder", "build_fast_encoder", "fold_conv_bn"]
 
@@ -74,13 +75,30 @@ _MKLDNN = (torch.backends.mkldnn.is_available()
            and hasattr(torch._C._nn, "mkldnn_reorder_conv2d_weight"))
 
 
+# oneDNN's bf16 / fp16 convolutions need the CPU's own instructions for them
+# (vldrive.precision): without them (an AVX2-only AMD EPYC, say) the op raises instead of
+# falling back, so those dtypes take the plain-conv path there
+def _packable(dtype: torch.dtype) -> bool:
+    if dtype == torch.bfloat16:
+        return native_bf16()
+    if dtype == torch.float16:
+        return native_fp16()
+    return dtype == torch.float32
+
+
+def packed_path(dtype: torch.dtype) -> bool:
+    """Whether `PackedConv` runs oneDNN's fused convolution here for a convolution computed in
+    ``dtype`` (the weight's, or autocast's)."""
+    return _MKLDNN and _packable(dtype)
+
+
 class PackedConv(nn.Module):
     """``conv`` (zero padding, any bias) then optionally ``+ residual`` then optionally ReLU,
     as ONE oneDNN call on channels_last activations, the weight packed once per input shape.
 
     Without packing, oneDNN reorders the weight on every call: for the 128→512 3×3 conv of a
     4×4 map that reorder was 70% of the call (bf16, batch 1). Falls back to plain torch ops
-    where the oneDNN ops are absent."""
+    where the oneDNN ops are absent or this CPU cannot run them in the weight's dtype."""
 
     def __init__(self, conv: nn.Conv2d, relu: bool = False):
         super().__init__()
@@ -105,7 +123,10 @@ class PackedConv(nn.Module):
 
     def forward(self, x: Tensor, residual: Tensor | None = None) -> Tensor:
         x = x.contiguous(memory_format=torch.channels_last)
-        if not _MKLDNN:
+        # under autocast the op runs in the autocast dtype whatever the weight's
+        dtype = (torch.get_autocast_dtype("cpu") if torch.is_autocast_enabled("cpu")
+                 and x.device.type == "cpu" else self.weight.dtype)
+        if not packed_path(dtype):
             y = F.conv2d(x, self.weight, self.bias, self.stride, self.padding, self.dilation,
                          self.groups)
             y = y if residual is None else y + residual
