@@ -7,16 +7,18 @@ LM stage). Measured here, in one process, on frames of a real frame store (``--d
 collected dataset whose store `vldrive train` has built) or on synthetic sensors:
 
 1. **feature cache**: ms per frame of `apps.data.features.build_feature_cache`'s inner loop
-   (batch 64, bf16 autocast, fp32 weights, the frames' `to_encoder_inputs` included), the
+   (batch 64, bf16 autocast or fp32 as `vldrive train` picks on this CPU, `--dtype` to force,
+   fp32 weights, the frames' `to_encoder_inputs` included), the
    eager encoder (every run before the fast path) against its inference fast path
    (`vldrive.fast_encoder`, the default now), interleaved repetitions;
 2. **encoder step**: ms of one encoder-stage training step (forward + backward, batch 32,
-   bf16 autocast), parameters and activations in the default layout against channels_last;
+   the same dtype), parameters and activations in the default layout against channels_last;
 3. the machine's bf16 / fp32 matmul peak (2048³, same threads) and each path's achieved
    GFLOP/s on what it computes (torch's flop counter).
 
 Usage: .venv/bin/python bench/train_encoder_cost.py [--data DIR] [--checkpoint DIR]
-       [--threads 2] [--reps 5]  →  bench/results/train_encoder_cost.md / .json
+       [--threads 2] [--reps 5] [--dtype auto|bf16|fp32] [--out PREFIX]
+       →  bench/results/train_encoder_cost.md / .json
 Run it alone: a second busy process halves 2-thread torch.
 """
 from __future__ import annotations
@@ -76,6 +78,9 @@ def main(argv=None) -> int:
     p.add_argument("--checkpoint", default=None, help="encoder weights (default: shipped model)")
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--reps", type=int, default=9)
+    p.add_argument("--dtype", choices=["auto", "bf16", "fp32"], default="auto",
+                   help="compute dtype (autocast); auto: what `vldrive train` picks here, bf16 "
+                        "where the CPU has bf16 arithmetic (vldrive.precision)")
     p.add_argument("--out", default=str(ROOT / "bench" / "results" / "train_encoder_cost"))
     a = p.parse_args(argv)
     torch.set_num_threads(a.threads)
@@ -86,7 +91,9 @@ def main(argv=None) -> int:
     model, _ = load_checkpoint(ck)
     cfg = model.cfg
     lut = SensorCodec(cfg).lut
-    amp = dict(device_type="cpu", dtype=torch.bfloat16)
+    from vldrive.precision import describe, native_bf16
+    dt = a.dtype if a.dtype != "auto" else ("bf16" if native_bf16() else "fp32")
+    amp = dict(device_type="cpu", dtype=torch.bfloat16, enabled=dt == "bf16")
 
     # 1. the feature cache's loop: inputs + encoder, eager against fast, interleaved
     enc = model.encoder.eval()
@@ -135,16 +142,19 @@ def main(argv=None) -> int:
     # 3. the machine, same threads
     m = machine_numbers()
     peak_bf, peak_fp = m["matmul_2048_bf16_gflops"], m["matmul_2048_fp32_gflops"]
+    peak = peak_bf if dt == "bf16" else peak_fp
+    amp_name = "bf16 autocast" if dt == "bf16" else "fp32"
 
     def gfs(flop, ms):
         return flop / (ms * 1e-3) / 1e9
 
     rows = [
-        ("feature cache, eager encoder (bf16 autocast, batch 64)", cache["eager"],
+        (f"feature cache, eager encoder ({amp_name}, batch 64)", cache["eager"],
          cache_min["eager"], fl_eager),
-        ("feature cache, fast path (bf16 autocast, batch 64)", cache["fast"], cache_min["fast"],
+        (f"feature cache, fast path ({amp_name}, batch 64)", cache["fast"], cache_min["fast"],
          fl_fast),
-        ("encoder step, default layout (fwd + bwd, batch 32), per frame", step["default"] / 32,
+        (f"encoder step, default layout (fwd + bwd, batch 32, {amp_name}), per frame",
+         step["default"] / 32,
          step_min["default"] / 32, fl_step / 32),
         ("encoder step, channels_last, per frame", step["channels_last"] / 32,
          step_min["channels_last"] / 32, fl_step / 32),
@@ -153,7 +163,8 @@ def main(argv=None) -> int:
             "command": " ".join([".venv/bin/python bench/train_encoder_cost.py",
                                  *(argv if argv is not None else sys.argv[1:])]),
             "machine": f"{platform.machine()}, {os.cpu_count()} cores, torch {torch.__version__}",
-            "threads": a.threads, "checkpoint": ck, "frames": source,
+            "threads": a.threads, "checkpoint": ck, "frames": source, "dtype": dt,
+            "cpu": describe(),
             "peaks_gflops": {"bf16": peak_bf, "fp32": peak_fp}}
     res = {"meta": meta, "feature_cache_ms_per_frame": cache, "encoder_step_ms": step,
            "feature_cache_ms_per_frame_min": cache_min, "encoder_step_ms_min": step_min,
@@ -163,7 +174,8 @@ def main(argv=None) -> int:
            "raw": {"cache": t, "steps": steps}}
     Path(a.out + ".json").write_text(json.dumps(res, indent=1))
     L = ["# The encoder's share of `make model`: feature cache and encoder-stage step", "",
-         f"- {meta['date']}, `{meta['command']}`, {meta['machine']}, {a.threads} torch threads",
+         f"- {meta['date']}, `{meta['command']}`, {meta['machine']}, {a.threads} torch threads; "
+         f"{meta['cpu']}; compute {amp_name}",
          f"- encoder weights: `{ck}`; inputs: {source}",
          f"- machine peak (2048³ matmul, {a.threads} threads): bf16 {peak_bf:.0f} GFLOP/s, "
          f"fp32 {peak_fp:.0f} GFLOP/s",
@@ -171,17 +183,17 @@ def main(argv=None) -> int:
          "vary by ±30 % between runs: compare within a run); GFLOP counted by torch's "
          "flop counter on what each path computes (the fast path skips the LiDAR cells the "
          "crop throws away)", "",
-         "| what | ms / frame | GFLOP / frame | achieved GFLOP/s | share of bf16 peak |",
+         f"| what | ms / frame | GFLOP / frame | achieved GFLOP/s | share of {dt} peak |",
          "|---|---:|---:|---:|---:|"]
     for name, ms, ms_min, fl in rows:
         L.append(f"| {name} | {ms:.2f} ({ms_min:.2f}) | {fl / 1e9:.3f} | {gfs(fl, ms):.0f} | "
-                 f"{100 * gfs(fl, ms) / peak_bf:.1f}% |")
+                 f"{100 * gfs(fl, ms) / peak:.1f}% |")
     L += ["",
           f"- feature cache: fast path **×{cache['eager'] / cache['fast']:.2f}** (of the minima "
           f"×{cache_min['eager'] / cache_min['fast']:.2f}) against the eager "
           f"encoder; reading and normalising the frames (`to_encoder_inputs`) "
           f"{cache['inputs']:.2f} ms / frame on top; largest |fast − eager| in bf16 "
-          f"{diff:.3f} (bf16 rounding of two orders of summation; `tests/test_train.py` checks "
+          f"{diff:.3f} (rounding of two orders of summation; `tests/test_train.py` checks "
           "the fast path's bf16 error against the fp32 features is the eager path's)",
           f"- encoder step: channels_last **×{step['default'] / step['channels_last']:.2f}** "
           f"({step['default']:.0f} → {step['channels_last']:.0f} ms a step of 32 frames)"]
