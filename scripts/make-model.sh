@@ -13,6 +13,9 @@
 # The LM stage lays out its sequences with one gather since session 35 (bench/train_lm_step.py):
 # this recipe's first 60 steps on this data took 80.8 s against 99.1 s before, byte-identical
 # weights (x1.23; candidate 28's longer clips x1.38), so ~24 min instead of 29.4: ~83 min expected.
+# On a CPU without bf16 arithmetic (the AVX2-only AMD EPYC of session 38) training runs fp32
+# (vldrive/precision.py; bf16 emulated would be x9 a step): collect 12.5 min there, and
+# bench/results/precision.md's fp32 steps put the encoder stage at ~60 min.
 # (The checkpoint is committed, so `make serve` never waits for this; the 40-minute recipe of
 # the first model, 700 encoder steps on 24k frames, did not learn to keep its lane.)
 # Run it alone: a second busy process makes 2-thread torch collapse (7 s instead of 1 s a step).
