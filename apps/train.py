@@ -75,7 +75,7 @@ class TrainConfig:
     grad_clip: float = 1.0
     # autocast matmuls/convs to bf16. None: where this CPU computes bf16 natively (AMX,
     # AVX512-BF16: 4–6× faster than fp32), fp32 where it does not (AVX2 only: bf16 is emulated
-    # there, ~90× slower; vldrive.precision). validate() settles it, so trainer.json and the
+    # there, a training step 9–15× slower; bench/results/precision.md). validate() settles it, so trainer.json and the
     # exported metadata say which one ran
     bf16: bool | None = None
     seed: int = 0

@@ -53,7 +53,7 @@ def _load(s: ServerSettings, ckpt: str | None):
         log.warning("no checkpoint: %s with RANDOM weights (seed %d); `make model` builds the "
                     "default model", s.preset, s.seed)
     if parse_dtype(s.dtype) == torch.bfloat16 and not native_bf16():
-        # emulated bf16 is ~90x slower than fp32 on such a CPU (vldrive.precision)
+        # emulated bf16: a serving step 5.8x slower than fp32 there (bench/results/precision.md)
         log.warning("dtype bf16 on a CPU without bf16 arithmetic (%s): expect steps far "
                     "slower than --dtype fp32", describe())
     if s.fast_encoder:

@@ -98,7 +98,8 @@ class PackedConv(nn.Module):
 
     Without packing, oneDNN reorders the weight on every call: for the 128→512 3×3 conv of a
     4×4 map that reorder was 70% of the call (bf16, batch 1). Falls back to plain torch ops
-    where the oneDNN ops are absent or this CPU cannot run them in the weight's dtype."""
+    where the oneDNN ops are absent or this CPU cannot run them in the dtype the conv
+    computes in (the weight's, or autocast's)."""
 
     def __init__(self, conv: nn.Conv2d, relu: bool = False):
         super().__init__()
