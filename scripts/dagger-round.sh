@@ -8,6 +8,11 @@
 #
 #   scripts/dagger-round.sh MODEL DATA SEED OUT [WEIGHT=2]
 #
+#   PARTS   which routes the model drives, space-separated NAME:SCENARIOS (default the two junction
+#           parts below); scripts/make-candidate.sh adds candidate 38's highway / racetrack part,
+#           highway:highway-follow,highway-lane-left,highway-lane-right,racetrack-follow
+#   ROUTES  routes per scenario (default 8)
+#
 # Writes WORKDIR/dagger-SEED-{roundabout,intersection} (the collected routes), WORKDIR/data-SEED
 # (the merged dataset, the DATA of the next round) and OUT (the training run; the model in
 # OUT/model), WORKDIR being DATA's parent. Measured on the 2-core dev machine: collection
@@ -30,16 +35,18 @@ export OMP_WAIT_POLICY=PASSIVE
 start=$(date +%s)
 
 # 1. the model drives, the expert labels (no steering noise: the model's own errors are the point)
-for part in roundabout:roundabout-exit-2,roundabout-exit-3 \
-            intersection:intersection-left,intersection-right,intersection-straight; do
+PARTS=${PARTS:-"roundabout:roundabout-exit-2,roundabout-exit-3 intersection:intersection-left,intersection-right,intersection-straight"}
+collected=()
+for part in $PARTS; do
   OMP_NUM_THREADS=1 "$PY" -m apps.cli collect --out "$WORK/dagger-$SEED-${part%%:*}" \
-      --scenarios "${part#*:}" --routes 8 --seed "$SEED" --noise 0 \
+      --scenarios "${part#*:}" --routes "${ROUTES:-8}" --seed "$SEED" --noise 0 \
       --policy-checkpoint "$MODEL" --workers 2
+  collected+=("$WORK/dagger-$SEED-${part%%:*}")
 done
+echo "DAgger round $SEED: collected in $(( $(date +%s) - start )) s"
 
 # 2. one dataset: DATA's routes and caches plus the new routes
-"$PY" -m apps.data.merge "$WORK/data-$SEED" "$DATA" \
-    "$WORK/dagger-$SEED-roundabout" "$WORK/dagger-$SEED-intersection"
+"$PY" -m apps.data.merge "$WORK/data-$SEED" "$DATA" "${collected[@]}"
 
 # 3. fine-tune MODEL (its training flags: candidate 14's recipe, at MODEL's own LM-frame stride:
 # an 8 s or 12 s window; clips of 25 LM frames, longer than the 20-frame window, so eviction

@@ -21,6 +21,8 @@
 # Run it alone: a second busy process makes 2-thread torch collapse (7 s instead of 1 s a step).
 #   MODEL_WORK   where the data and the runs go (default .cache/model; ~4 GB)
 #   MODEL_OUT    the checkpoint directory written at the end (default checkpoints/vldrive-mini)
+#   MODEL_STAGES which stages run (default "collect encoder lm"; scripts/make-candidate.sh runs
+#                collect alone for its data)
 #   LM_ARGS      extra flags for the LM stage, for experiments on the recipe (default none: the
 #                recipe as it is), e.g. LM_ARGS='--ema 0.995' (OUT/model the average of the
 #                weights, WORK/lm/model-raw as trained: one run gives both)
@@ -33,11 +35,14 @@ DATA="$WORK/data"
 export OMP_WAIT_POLICY=PASSIVE
 start=$(date +%s)
 stage() { echo "[make-model] $1 done at $(( $(date +%s) - start )) s"; }
+STAGES=" ${MODEL_STAGES:-collect encoder lm} "
+runs() { [[ $STAGES == *" $1 "* ]]; }
 
 # 1. data: route seeds 0… (evaluation uses seeds >= 100000), DART-style steering noise.
 # 20 routes per roundabout exit (8 left exits 2 / 3 never taken: the model left at exit 1),
 # 8 racetrack routes, and 600 m highway / racetrack routes (seeds 5000…, their own directories)
 # so that the long split's regime — laps, dense traffic, minutes of lane keeping — is in the data
+if runs collect; then
 for spec in intersection:30 roundabout:20 highway:4 racetrack:8; do
   "$PY" -m apps.cli collect --out "$DATA" --scenarios "${spec%%:*}" --routes "${spec##*:}" \
       --seed 0 --noise 1.5 --workers 2 --preset vldrive-mini
@@ -45,10 +50,14 @@ done
 "$PY" -m apps.cli collect --out "$DATA" --scenarios highway-follow,racetrack-follow --routes 3 \
     --seed 5000 --route-m 600 --noise 1.5 --workers 2 --preset vldrive-mini
 stage collect
+fi
 
 # 2. encoder pre-training (per frame, command-conditioned waypoints), seed 0
+if runs encoder; then
 "$PY" -m apps.cli train --recipe mini-encoder --data "$DATA" --out "$WORK/encoder" --seed 0
 stage encoder
+fi
+runs lm || exit 0
 
 # 3. CCDP + MEFA + LM + heads on clips, frozen encoder through the feature cache, seed 0
 "$PY" -m apps.cli train --recipe mini-lm --data "$DATA" --out "$WORK/lm" --seed 0 \

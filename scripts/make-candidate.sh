@@ -1,0 +1,102 @@
+#!/usr/bin/env bash
+# Issue 14's best chain as one script: candidate 42's recipe rebuilt from make model's data, so
+# that a lost cache costs machine time, not archaeology.
+#
+#   scripts/make-candidate.sh OUT            (the candidate in OUT/model)
+#
+# The stages, each skipped when its result is already there (a stopped run resumes at the stage
+# it was in; a half-done DAgger round is redone):
+#   1. data   make model's expert data (scripts/make-model.sh's stage 1, MODEL_STAGES=collect)
+#   2. enc    the shipped checkpoint's encoder with everything else drawn afresh
+#             (scripts/encoder-only.py: make model's own encoder loses the turns, candidate 2)
+#   3. lm0    candidate 28's LM stage on the expert data: a 12 s window (LM-frame stride 6,
+#             clips of 150 frames, 25 LM frames: longer than the 20-frame window, so eviction is
+#             trained), --instruction-weight 0.5 --counterfactual 0.5, 900 steps, seed 0
+#   4. round1…ROUNDS   DAgger (scripts/dagger-round.sh): the last model drives the junction
+#             routes (roundabout exits 2 / 3, the three intersection turns) and candidate 38's
+#             highway / racetrack routes, ROUTES each, while the expert labels every frame and
+#             takes over past 1.5 m / 0.35 rad; the routes are merged into the data and the
+#             model fine-tuned 300 steps on it — the next round's driver
+#   5. final  candidate 42's LM stage: from the encoder up on all of it, FINAL_STEPS steps at
+#             training seed SEED (the DAgger models are only drivers, as for candidates 28–42)
+#
+# What differs from candidate 42 (whose data can no longer be rebuilt: its 336 DAgger routes
+# were driven by six earlier candidates of a fine-tuning chain, candidates 14–25 and 28/35/37):
+# here the drivers are this chain's own models, ROUNDS × (40 junction + 32 highway / racetrack)
+# routes at ROUTES=8 (candidate 42: 200 + 96).
+#
+#   CAND_WORK    where the rounds and runs go (default .cache/candidate)
+#   DATA         the expert data (default .cache/model/data: make model's, shared with it)
+#   ROUNDS       DAgger rounds (default 2)
+#   ROUTES       routes per scenario and round (default 8)
+#   SEED         the final stage's training seed (default 1: candidate 42's)
+#   FINAL_STEPS  the final stage's steps (default 1800: candidate 42's)
+#   FINAL_ARGS   extra flags for the final stage (e.g. '--ema 0.995')
+# Run it alone: a second busy process makes 2-thread torch collapse.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+if [ $# -ne 1 ]; then
+  echo "usage: $0 OUT" >&2
+  exit 2
+fi
+OUT=${1%/}
+PY=${PY:-.venv/bin/python}
+WORK=${CAND_WORK:-.cache/candidate}
+DATA=${DATA:-.cache/model/data}
+ROUNDS=${ROUNDS:-2}
+ROUTES=${ROUTES:-8}
+SEED=${SEED:-1}
+FINAL_STEPS=${FINAL_STEPS:-1800}
+export OMP_WAIT_POLICY=PASSIVE
+# candidate 28's LM flags, shared by lm0 and the final stage (dagger-round.sh reads the stride
+# from its model and sets the same clips)
+LM_FLAGS=(--instruction-weight 0.5 --counterfactual 0.5 --lm-frame-stride 6 --clip-frames 150)
+mkdir -p "$WORK"
+start=$(date +%s)
+stage() { echo "[make-candidate] $1 done at $(( $(date +%s) - start )) s"; }
+have() { [ -f "$1/config.json" ]; }
+
+# 1. data
+if [ ! -f "$DATA/dataset_index.txt" ]; then
+  MODEL_WORK=$(dirname "$DATA") MODEL_STAGES=collect scripts/make-model.sh
+  [ "$DATA" = "$(dirname "$DATA")/data" ] || { echo "DATA: make-model.sh writes <dir>/data" >&2; exit 2; }
+fi
+stage data
+
+# 2. enc
+have "$WORK/enc" || "$PY" scripts/encoder-only.py checkpoints/vldrive-mini "$WORK/enc" --seed 0
+stage enc
+
+# 3. lm0
+if ! have "$WORK/lm0/model"; then
+  "$PY" -m apps.cli train --recipe mini-lm --data "$DATA" --out "$WORK/lm0" --seed 0 \
+      --init "$WORK/enc" --no-progress --threads 2 "${LM_FLAGS[@]}"
+fi
+stage lm0
+
+# 4. DAgger rounds: round r's routes from route seed 7000 + 100 r (DAgger routes are 7000–7999)
+driver="$WORK/lm0/model"; data="$DATA"
+for r in $(seq 1 "$ROUNDS"); do
+  seed=$(( 7000 + 100 * r ))
+  if ! have "$WORK/round$r/model"; then
+    rm -rf "$WORK/round$r" "$WORK/data-$seed" "$WORK"/dagger-$seed-*
+    # dagger-round.sh writes next to its DATA; the first round's DATA is the expert data, so
+    # give it a link inside WORK
+    [ "$r" -gt 1 ] || { ln -sfn "$(realpath "$DATA")" "$WORK/data-expert"; data="$WORK/data-expert"; }
+    PARTS="roundabout:roundabout-exit-2,roundabout-exit-3 \
+intersection:intersection-left,intersection-right,intersection-straight \
+highway:highway-follow,highway-lane-left,highway-lane-right,racetrack-follow" \
+    ROUTES=$ROUTES PY=$PY scripts/dagger-round.sh "$driver" "$data" "$seed" "$WORK/round$r"
+  fi
+  driver="$WORK/round$r/model"; data="$WORK/data-$seed"
+  stage "round$r"
+done
+
+# 5. final
+if ! have "$OUT/model"; then
+  "$PY" -m apps.cli train --recipe mini-lm --data "$data" --out "$OUT" --seed "$SEED" \
+      --init "$WORK/enc" --no-progress --threads 2 --steps "$FINAL_STEPS" "${LM_FLAGS[@]}" \
+      ${FINAL_ARGS:-}
+fi
+stage final
+echo "candidate written to $OUT/model in $(( $(date +%s) - start )) s (data: $data)"
