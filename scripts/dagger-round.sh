@@ -12,6 +12,8 @@
 #           parts below); scripts/make-candidate.sh adds candidate 38's highway / racetrack part,
 #           highway:highway-follow,highway-lane-left,highway-lane-right,racetrack-follow
 #   ROUTES  routes per scenario (default 8)
+#   COLLECT_ONLY=1  stop after the merge (no fine-tune; OUT unused): the last round of a chain
+#           whose next model trains from the encoder up (scripts/make-candidate.sh)
 #
 # Writes WORKDIR/dagger-SEED-{roundabout,intersection} (the collected routes), WORKDIR/data-SEED
 # (the merged dataset, the DATA of the next round) and OUT (the training run; the model in
@@ -47,6 +49,11 @@ echo "DAgger round $SEED: collected in $(( $(date +%s) - start )) s"
 
 # 2. one dataset: DATA's routes and caches plus the new routes
 "$PY" -m apps.data.merge "$WORK/data-$SEED" "$DATA" "${collected[@]}"
+
+if [ "${COLLECT_ONLY:-0}" = 1 ]; then
+  echo "DAgger round $SEED from $MODEL merged into $WORK/data-$SEED in $(( $(date +%s) - start )) s"
+  exit 0
+fi
 
 # 3. fine-tune MODEL (its training flags: candidate 14's recipe, at MODEL's own LM-frame stride:
 # an 8 s or 12 s window; clips of 25 LM frames, longer than the 20-frame window, so eviction

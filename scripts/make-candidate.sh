@@ -16,7 +16,8 @@
 #             routes (roundabout exits 2 / 3, the three intersection turns) and candidate 38's
 #             highway / racetrack routes, ROUTES each, while the expert labels every frame and
 #             takes over past 1.5 m / 0.35 rad; the routes are merged into the data and the
-#             model fine-tuned 300 steps on it — the next round's driver
+#             model fine-tuned 300 steps on it — the next round's driver (the last round
+#             only collects: its data is the final stage's)
 #   5. final  candidate 42's LM stage: from the encoder up on all of it, FINAL_STEPS steps at
 #             training seed SEED (the DAgger models are only drivers, as for candidates 28–42)
 #
@@ -78,7 +79,8 @@ stage lm0
 driver="$WORK/lm0/model"; data="$DATA"
 for r in $(seq 1 "$ROUNDS"); do
   seed=$(( 7000 + 100 * r ))
-  if ! have "$WORK/round$r/model"; then
+  last=$([ "$r" -eq "$ROUNDS" ] && echo 1 || echo 0)
+  if ! have "$WORK/round$r/model" && ! [ -f "$WORK/round$r/collected" ]; then
     rm -rf "$WORK/round$r" "$WORK/data-$seed" "$WORK"/dagger-$seed-*
     # dagger-round.sh writes next to its DATA; the first round's DATA is the expert data, so
     # give it a link inside WORK
@@ -86,7 +88,9 @@ for r in $(seq 1 "$ROUNDS"); do
     PARTS="roundabout:roundabout-exit-2,roundabout-exit-3 \
 intersection:intersection-left,intersection-right,intersection-straight \
 highway:highway-follow,highway-lane-left,highway-lane-right,racetrack-follow" \
-    ROUTES=$ROUTES PY=$PY scripts/dagger-round.sh "$driver" "$data" "$seed" "$WORK/round$r"
+    COLLECT_ONLY=$last ROUTES=$ROUTES PY=$PY \
+        scripts/dagger-round.sh "$driver" "$data" "$seed" "$WORK/round$r"
+    [ "$last" = 0 ] || { mkdir -p "$WORK/round$r"; touch "$WORK/round$r/collected"; }
   fi
   driver="$WORK/round$r/model"; data="$WORK/data-$seed"
   stage "round$r"
