@@ -12,6 +12,9 @@
 #           parts below); scripts/make-candidate.sh adds candidate 38's highway / racetrack part,
 #           highway:highway-follow,highway-lane-left,highway-lane-right,racetrack-follow
 #   ROUTES  routes per scenario (default 8)
+#   STEPS   fine-tune steps (default 300)
+#   COLLECT_ARGS / TRAIN_ARGS  extra flags for the collection / the fine-tune (tests: shorter
+#           routes, smaller batches)
 #   COLLECT_ONLY=1  stop after the merge (no fine-tune; OUT unused): the last round of a chain
 #           whose next model trains from the encoder up (scripts/make-candidate.sh)
 #
@@ -42,7 +45,7 @@ collected=()
 for part in $PARTS; do
   OMP_NUM_THREADS=1 "$PY" -m apps.cli collect --out "$WORK/dagger-$SEED-${part%%:*}" \
       --scenarios "${part#*:}" --routes "${ROUTES:-8}" --seed "$SEED" --noise 0 \
-      --policy-checkpoint "$MODEL" --workers 2
+      --policy-checkpoint "$MODEL" --workers 2 ${COLLECT_ARGS:-}
   collected+=("$WORK/dagger-$SEED-${part%%:*}")
 done
 echo "DAgger round $SEED: collected in $(( $(date +%s) - start )) s"
@@ -61,7 +64,7 @@ fi
 STRIDE=$("$PY" -c "import json, sys; print(json.load(open(sys.argv[1]))['config']['lm_frame_stride'])" \
     "$MODEL/config.json")
 "$PY" -m apps.cli train --recipe mini-lm --data "$WORK/data-$SEED" --out "$OUT" --seed 0 \
-    --init "$MODEL" --no-progress --steps 300 --lr 3e-4 --warmup 20 --threads 2 \
+    --init "$MODEL" --no-progress --steps "${STEPS:-300}" --lr 3e-4 --warmup 20 --threads 2 \
     --instruction-weight 0.5 --counterfactual 0.5 --lm-frame-stride "$STRIDE" --clip-frames $(( 25 * STRIDE )) \
-    --sample-weights "(roundabout-exit-[23]|intersection-.*)/seed07.*=$WEIGHT"
+    --sample-weights "(roundabout-exit-[23]|intersection-.*)/seed07.*=$WEIGHT" ${TRAIN_ARGS:-}
 echo "DAgger round from $MODEL written to $OUT/model in $(( $(date +%s) - start )) s"

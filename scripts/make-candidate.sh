@@ -26,6 +26,12 @@
 # here the drivers are this chain's own models, ROUNDS × (40 junction + 32 highway / racetrack)
 # routes at ROUTES=8 (candidate 42: 200 + 96).
 #
+#   ENC_FROM     the checkpoint whose encoder the chain keeps (default checkpoints/vldrive-mini)
+#   PARTS        the routes the DAgger models drive (dagger-round.sh's NAME:SCENARIOS list;
+#                default the junction and the highway / racetrack parts)
+#   LM0_STEPS / ROUND_STEPS   lm0's steps (default the recipe's 900) / each fine-tune's (300)
+#   TRAIN_ARGS / COLLECT_ARGS extra flags for every training stage / every DAgger collection
+#                (tests run the whole chain on a tiny model with these)
 #   CAND_WORK    where the rounds and runs go (default .cache/candidate)
 #   DATA         the expert data (default .cache/model/data: make model's, shared with it)
 #   ROUNDS       DAgger rounds (default 2)
@@ -48,6 +54,10 @@ ROUNDS=${ROUNDS:-2}
 ROUTES=${ROUTES:-8}
 SEED=${SEED:-1}
 FINAL_STEPS=${FINAL_STEPS:-1800}
+ENC_FROM=${ENC_FROM:-checkpoints/vldrive-mini}
+PARTS=${PARTS:-"roundabout:roundabout-exit-2,roundabout-exit-3 \
+intersection:intersection-left,intersection-right,intersection-straight \
+highway:highway-follow,highway-lane-left,highway-lane-right,racetrack-follow"}
 export OMP_WAIT_POLICY=PASSIVE
 # candidate 28's LM flags, shared by lm0 and the final stage (dagger-round.sh reads the stride
 # from its model and sets the same clips)
@@ -65,13 +75,14 @@ fi
 stage data
 
 # 2. enc
-have "$WORK/enc" || "$PY" scripts/encoder-only.py checkpoints/vldrive-mini "$WORK/enc" --seed 0
+have "$WORK/enc" || "$PY" scripts/encoder-only.py "$ENC_FROM" "$WORK/enc" --seed 0
 stage enc
 
 # 3. lm0
 if ! have "$WORK/lm0/model"; then
   "$PY" -m apps.cli train --recipe mini-lm --data "$DATA" --out "$WORK/lm0" --seed 0 \
-      --init "$WORK/enc" --no-progress --threads 2 "${LM_FLAGS[@]}"
+      --init "$WORK/enc" --no-progress --threads 2 "${LM_FLAGS[@]}" \
+      ${LM0_STEPS:+--steps "$LM0_STEPS"} ${TRAIN_ARGS:-}
 fi
 stage lm0
 
@@ -85,10 +96,7 @@ for r in $(seq 1 "$ROUNDS"); do
     # dagger-round.sh writes next to its DATA; the first round's DATA is the expert data, so
     # give it a link inside WORK
     [ "$r" -gt 1 ] || { ln -sfn "$(realpath "$DATA")" "$WORK/data-expert"; data="$WORK/data-expert"; }
-    PARTS="roundabout:roundabout-exit-2,roundabout-exit-3 \
-intersection:intersection-left,intersection-right,intersection-straight \
-highway:highway-follow,highway-lane-left,highway-lane-right,racetrack-follow" \
-    COLLECT_ONLY=$last ROUTES=$ROUTES PY=$PY \
+    PARTS=$PARTS COLLECT_ONLY=$last ROUTES=$ROUTES STEPS=${ROUND_STEPS:-300} PY=$PY \
         scripts/dagger-round.sh "$driver" "$data" "$seed" "$WORK/round$r"
     [ "$last" = 0 ] || { mkdir -p "$WORK/round$r"; touch "$WORK/round$r/collected"; }
   fi
@@ -100,7 +108,7 @@ done
 if ! have "$OUT/model"; then
   "$PY" -m apps.cli train --recipe mini-lm --data "$data" --out "$OUT" --seed "$SEED" \
       --init "$WORK/enc" --no-progress --threads 2 --steps "$FINAL_STEPS" "${LM_FLAGS[@]}" \
-      ${FINAL_ARGS:-}
+      ${TRAIN_ARGS:-} ${FINAL_ARGS:-}
 fi
 stage final
 echo "candidate written to $OUT/model in $(( $(date +%s) - start )) s (data: $data)"
