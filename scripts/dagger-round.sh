@@ -18,7 +18,7 @@
 #   COLLECT_ONLY=1  stop after the merge (no fine-tune; OUT unused): the last round of a chain
 #           whose next model trains from the encoder up (scripts/make-candidate.sh)
 #
-# Writes WORKDIR/dagger-SEED-{roundabout,intersection} (the collected routes), WORKDIR/data-SEED
+# Writes WORKDIR/dagger-SEED-NAME for each part (the collected routes), WORKDIR/data-SEED
 # (the merged dataset, the DATA of the next round) and OUT (the training run; the model in
 # OUT/model), WORKDIR being DATA's parent. Measured on the 2-core dev machine: collection
 # ~4 + 3 min alone, feature encoding of the new ~9k frames ~3 min, 300 steps ~5.5 min (2 threads).

@@ -69,8 +69,9 @@ have() { [ -f "$1/config.json" ]; }
 
 # 1. data
 if [ ! -f "$DATA/dataset_index.txt" ]; then
+  [ "$(basename "$DATA")" = data ] || { echo "DATA: $DATA/dataset_index.txt not found (make-model.sh \
+would write <dir>/data)" >&2; exit 2; }
   MODEL_WORK=$(dirname "$DATA") MODEL_STAGES=collect scripts/make-model.sh
-  [ "$DATA" = "$(dirname "$DATA")/data" ] || { echo "DATA: make-model.sh writes <dir>/data" >&2; exit 2; }
 fi
 stage data
 
@@ -91,7 +92,9 @@ driver="$WORK/lm0/model"; data="$DATA"
 for r in $(seq 1 "$ROUNDS"); do
   seed=$(( 7000 + 100 * r ))
   last=$([ "$r" -eq "$ROUNDS" ] && echo 1 || echo 0)
-  if ! have "$WORK/round$r/model" && ! [ -f "$WORK/round$r/collected" ]; then
+  # done: its model, or for the last round its collection (a round that was last in an earlier
+  # run with fewer ROUNDS is redone, since it now has to drive the next)
+  if ! have "$WORK/round$r/model" && ! { [ "$last" = 1 ] && [ -f "$WORK/round$r/collected" ]; }; then
     rm -rf "$WORK/round$r" "$WORK/data-$seed" "$WORK"/dagger-$seed-*
     # dagger-round.sh writes next to its DATA; the first round's DATA is the expert data, so
     # give it a link inside WORK
