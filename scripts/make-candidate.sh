@@ -34,7 +34,8 @@
 #                (tests run the whole chain on a tiny model with these)
 #   CAND_WORK    where the rounds and runs go (default .cache/candidate)
 #   DATA         the expert data (default .cache/model/data: make model's, shared with it)
-#   ROUNDS       DAgger rounds (default 2)
+#   ROUNDS       DAgger rounds (default 2; ROUNDS=1, candidate 49, 79 min without the data, lost
+#                roundabout exits 2 / 3: short 0.65 against candidate 48's 0.84)
 #   ROUTES       routes per scenario and round (default 8)
 #   SEED         the final stage's training seed (default 1: candidate 42's)
 #   FINAL_STEPS  the final stage's steps (default 1800: candidate 42's)
