@@ -149,7 +149,7 @@ class VehicleSim:
         self._lidar = lidar
         self._world: WorldMap | None = None
         self._cameras: Cameras | None = None
-        self._colors: dict = {}
+        self._colors: dict = {}                    # object -> palette index (object_boxes)
         self._frame_cache: tuple[int, Frame] | None = None
         self._rng = np.random.default_rng([self.seed, SCENARIOS.index(scenario), 99])
         self._lanes = [ln for to in self.env.road.network.graph.values()
@@ -159,7 +159,9 @@ class VehicleSim:
         self.spoken: list[dict] = []               # every text the navigator said, with tick
         self.last_expert: ExpertAction | None = None
         self.timing = {"sim_s": 0.0, "render_s": 0.0, "lidar_s": 0.0, "ticks": 0, "frames": 0}
-        self._contacts: set[int] = set()
+        # keyed by the objects (identity hashing), never id(): a removed car's id can be reused
+        # by a later one, whose contact would then go uncounted
+        self._contacts: set = set()
         # navigator state
         self._next_event = 0
         self._true_text = ""
@@ -170,7 +172,7 @@ class VehicleSim:
         self._mislead_until: int | None = None
         self._notice_plan = list(self.sc.notices) if notices else []
         self._last_dynamic_notice = -NOTICE_GAP
-        self._lead_speed: dict[int, float] = {}
+        self._lead_speed: dict = {}                # lead vehicle -> its speed a tick ago
         self._navigate(initial=True)
 
     # --- sensors ---------------------------------------------------------------------------
@@ -337,10 +339,10 @@ class VehicleSim:
             d = v.position - ego.position
             fwd, lat = float(d @ F), float(abs(d[0] * F[1] - d[1] * F[0]))
             if 0 < fwd < 25 and lat < 2.5:
-                prev = self._lead_speed.get(id(v))
+                prev = self._lead_speed.get(v)
                 if prev is not None and (prev - v.speed) / DT > 3.0:
                     found = True
-                speeds[id(v)] = float(v.speed)
+                speeds[v] = float(v.speed)
         self._lead_speed = speeds
         return found
 
@@ -447,8 +449,8 @@ class VehicleSim:
                     partners.append(o)
             for o in partners:
                 static = not isinstance(o, _V)
-                if id(o) not in self._contacts:
-                    self._contacts.add(id(o))
+                if o not in self._contacts:
+                    self._contacts.add(o)
                     out.append(("collision_static" if static else "collision_vehicle",
                                 type(o).__name__))
                 if static:

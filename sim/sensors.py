@@ -222,7 +222,11 @@ def object_boxes(ego, vehicles, objects=(), colors: dict | None = None,
                  max_range: float = 90.0) -> ObjectBoxes:
     """Boxes of the other ``vehicles`` and road ``objects`` within ``max_range`` of ``ego``.
     ``colors`` (a dict kept by the caller) assigns each object a palette colour in order of
-    first appearance, so colours are stable and deterministic."""
+    first appearance, so colours are stable and deterministic. It is keyed by the objects
+    themselves (identity hashing), not by ``id()``: holding them keeps a removed car's address
+    from being reused by a car spawned later, which then took the removed car's colour (an
+    ``id`` reuse depends on the process's allocation history, so the same route rendered other
+    colours in another process)."""
     colors = colors if colors is not None else {}
     h = float(ego.heading)
     ch, sh = math.cos(h), math.sin(h)
@@ -231,10 +235,9 @@ def object_boxes(ego, vehicles, objects=(), colors: dict | None = None,
         d = np.asarray(o.position, dtype=np.float64) - ego.position
         if d @ d > max_range ** 2:
             continue
-        key = id(o)
-        if key not in colors:
-            colors[key] = len(colors)
-        col = _OBSTACLE_RGB if static else _PALETTE[colors[key] % len(_PALETTE)]
+        if o not in colors:
+            colors[o] = len(colors)
+        col = _OBSTACLE_RGB if static else _PALETTE[colors[o] % len(_PALETTE)]
         rows.append((d[0] * ch + d[1] * sh, -d[0] * sh + d[1] * ch, float(o.heading) - h,
                      float(getattr(o, "LENGTH", 5.0)), float(getattr(o, "WIDTH", 2.0)),
                      1.0 if static else 1.5, static, col))

@@ -154,6 +154,39 @@ def test_lidar_vehicle_ten_metres_ahead():
     assert np.min(side[:, 1]) == pytest.approx(20.0, abs=0.15)
 
 
+def test_cars_spawned_after_others_left_get_their_own_colour():
+    """A car that leaves (removed from the road, freed) and one spawned after it: CPython hands
+    the new car the freed address, so keying the colours by ``id()`` gave it the old car's
+    colour, and whether it did depended on the process's allocation history (the same route
+    rendered other colours in another collect worker). Each car gets the next palette colour."""
+    from sim.sensors import _PALETTE
+    sim = VehicleSim("highway-follow", 0, TINY_SPEC)
+    ego, road = sim.ego, sim.env.road
+    F = np.array([math.cos(ego.heading), math.sin(ego.heading)])
+    colors = {}
+    for k in range(len(_PALETTE) + 2):
+        car = type(ego)(road, ego.position + 15.0 * F, ego.heading, 0.0)
+        boxes = object_boxes(ego, [ego, car], colors=colors)
+        assert np.array_equal(boxes.color[0], _PALETTE[k % len(_PALETTE)]), k
+        del car, boxes                                   # the car leaves: its address is free
+
+
+def test_every_contact_with_a_new_car_counts():
+    """The collision check remembers its partners (a contact counts once) and takes each off
+    the road; a car spawned after that gets the freed address from CPython, so with the
+    partners remembered by ``id()`` its contact went uncounted (a missed infraction, and only
+    in processes whose allocations happened to line up). Every new car's contact counts."""
+    sim = VehicleSim("highway-follow", 0, TINY_SPEC)
+    ego, road = sim.ego, sim.env.road
+    for k in range(4):
+        car = type(ego)(road, ego.position.copy(), ego.heading, 0.0)
+        road.vehicles.append(car)
+        ego.crashed = True
+        assert sim._collisions() == [("collision_vehicle", type(car).__name__)], k
+        assert car not in road.vehicles and not ego.crashed   # the partner is taken away
+        del car
+
+
 # --- the expert and the navigator ------------------------------------------------------------
 
 @pytest.mark.parametrize("name", ["intersection-left", "intersection-right", "highway-lane-left"])
