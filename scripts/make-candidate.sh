@@ -4,6 +4,12 @@
 #
 #   scripts/make-candidate.sh OUT            (the candidate in OUT/model)
 #
+# Measured (suite seeds 3-5, bench/results/candidates/): three runs of the defaults, candidates
+# 48 and 50 (SEED=1, two chains) and 51 (SEED=2 on candidate 50's data), drive short to 0.84 /
+# 0.87 / 0.89 of the expert and tiny to 0.76 / 0.81 / 0.77. On the 2-core AVX2 EPYC (fp32),
+# 109-127 min with the data: data 14.6, lm0 31-34, round 1 17-27 (collection 12-15; the
+# fine-tune 4.9 where the new routes' feature cache was already built), round 2 12-15, final 29-39.
+#
 # The stages, each skipped when its result is already there (a stopped run resumes at the stage
 # it was in; a half-done DAgger round is redone):
 #   1. data   make model's expert data (scripts/make-model.sh's stage 1, MODEL_STAGES=collect)
