@@ -1,4 +1,5 @@
-"""Checkpoints: a directory of config.json + model.safetensors + tokenizer.json.
+"""Checkpoints: a directory of config.json + model.safetensors + tokenizer.json; a frozen
+encoder: config.json + encoder.safetensors (the encoder's weights alone) + tokenizer.json.
 
 Loading never unpickles: weights come from safetensors (or, for foreign `.pt` files,
 `torch.load(weights_only=True)` in checkpoint_lmdrive). Also imports HF LLaMA-family language
@@ -21,6 +22,7 @@ from .tokenizer import InstructionTokenizer
 FORMAT = "vldrive-checkpoint"
 VERSION = 1
 CONFIG_FILE, WEIGHTS_FILE, TOKENIZER_FILE = "config.json", "model.safetensors", "tokenizer.json"
+ENCODER_FILE, ENCODER_PREFIX = "encoder.safetensors", "encoder."
 TRAINING_ONLY_PREFIXES = ("reconstructor.",)
 
 DTYPES = {"fp32": torch.float32, "float32": torch.float32, "bf16": torch.bfloat16,
@@ -98,6 +100,67 @@ def load_checkpoint(directory: str | Path, dtype: str | torch.dtype = "fp32",
         raise ValueError(f"tokenizer: vocab {tok.vocab_size} exceeds lm.vocab_size "
                          f"{cfg.lm.vocab_size}")
     return model, tok
+
+
+# ---------------------------------------------------------------- frozen encoder
+
+def save_encoder(model: VLDrive, directory: str | Path, tokenizer: InstructionTokenizer,
+                 metadata: dict | None = None) -> Path:
+    """Write a frozen-encoder directory: the model's config (the encoder and sensor sections
+    are what a user is checked against), its `encoder.*` weights alone, and the tokenizer.
+    Why its own format: the LM stage trains on top of a fixed encoder (the paper keeps
+    LMDrive's pre-trained encoder fixed, §4), so `make model` takes one as an input instead of
+    retraining it, and the file must exist where the full checkpoint does not."""
+    d = Path(directory)
+    d.mkdir(parents=True, exist_ok=True)
+    sd = {k: v.detach().contiguous() for k, v in model.state_dict().items()
+          if k.startswith(ENCODER_PREFIX)}
+    save_file(sd, str(d / ENCODER_FILE), metadata={"format": FORMAT, "version": str(VERSION),
+                                                    "contents": "encoder"})
+    meta = {"format": FORMAT, "version": VERSION, "config": model.cfg.to_dict(),
+            "contents": "encoder"}
+    if metadata:
+        meta["metadata"] = metadata
+    (d / CONFIG_FILE).write_text(json.dumps(meta, indent=2, sort_keys=True))
+    tokenizer.save(d / TOKENIZER_FILE)
+    return d
+
+
+def load_encoder_state(directory: str | Path, model: VLDrive) -> dict[str, torch.Tensor]:
+    """The `encoder.*` weights of a frozen-encoder directory or of a full checkpoint, for
+    model (not changed). Strict: the directory's encoder and sensor configs must equal its
+    (the same weights on other crops or another BEV grid would encode other features), and
+    every encoder key of the model must be there with its shape, and no other."""
+    d, cfg = Path(directory), model.cfg
+    src = read_config(d)
+    for part in ("encoder", "sensors"):
+        if getattr(src, part) != getattr(cfg, part):
+            raise ConfigError(f"{part}: {d / CONFIG_FILE}'s {part} config differs from the "
+                              f"model's (preset {src.name!r} against {cfg.name!r})")
+    path = d / ENCODER_FILE if (d / ENCODER_FILE).is_file() else d / WEIGHTS_FILE
+    if not path.is_file():
+        raise FileNotFoundError(f"encoder: neither {d / ENCODER_FILE} nor {d / WEIGHTS_FILE} "
+                                f"found")
+    want = {k: v for k, v in model.state_dict().items() if k.startswith(ENCODER_PREFIX)}
+    got: dict[str, torch.Tensor] = {}
+    with safe_open(str(path), framework="pt") as f:
+        for k in f.keys():
+            if not k.startswith(ENCODER_PREFIX):
+                if path.name == ENCODER_FILE:
+                    raise ValueError(f"encoder weights: unexpected key {k!r} in {path}")
+                continue                      # a full checkpoint: its other weights are not ours
+            if k not in want:
+                raise ValueError(f"encoder weights: unexpected key {k!r} in {path}")
+            t = f.get_tensor(k)
+            if tuple(t.shape) != tuple(want[k].shape):
+                raise ValueError(f"encoder weights: {k!r} has shape {tuple(t.shape)}, "
+                                 f"expected {tuple(want[k].shape)}")
+            got[k] = t
+    missing = [k for k in want if k not in got]
+    if missing:
+        raise ValueError(f"encoder weights: missing key {missing[0]!r} ({len(missing)} missing) "
+                         f"in {path}")
+    return got
 
 
 # ---------------------------------------------------------------- HF LLaMA-family import
