@@ -31,8 +31,9 @@ test: $(STAMP)
 	@scripts/ensure-test-tools.sh
 	$(VPY) -m pytest
 
-# The default model (checkpoints/vldrive-mini, committed): rebuilt from scratch by the
-# project's own collect + train (scripts/make-model.sh, ~95 min on 2 cores) when missing.
+# The default model (checkpoints/vldrive-mini, committed): rebuilt by the project's own
+# collect + train on the committed frozen encoder (scripts/make-model.sh, ~127 min on 2 cores)
+# when missing.
 MODEL := checkpoints/vldrive-mini/config.json
 model: $(MODEL)
 $(MODEL): | $(STAMP)

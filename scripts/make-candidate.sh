@@ -9,12 +9,15 @@
 # 0.87 / 0.89 of the expert and tiny to 0.76 / 0.81 / 0.77. On the 2-core AVX2 EPYC (fp32),
 # 109-127 min with the data: data 14.6, lm0 31-34, round 1 17-27 (collection 12-15; the
 # fine-tune 4.9 where the new routes' feature cache was already built), round 2 12-15, final 29-39.
+# `make model` runs it (scripts/make-model.sh, recipe chain); the shipped model is candidate 50.
+# LM0_STEPS=450 FINAL_STEPS=1200 (candidate 52: 69.9 min after the data and its cache) lost the
+# left turns and roundabout exit 2 (tiny 0.72): the defaults stay.
 #
 # The stages, each skipped when its result is already there (a stopped run resumes at the stage
 # it was in; a half-done DAgger round is redone):
 #   1. data   make model's expert data (scripts/make-model.sh's stage 1, MODEL_STAGES=collect)
-#   2. enc    the shipped checkpoint's encoder with everything else drawn afresh
-#             (scripts/encoder-only.py: make model's own encoder loses the turns, candidate 2)
+#   2. enc    the frozen encoder with everything else drawn afresh (scripts/encoder-only.py:
+#             make model's scratch encoder loses the turns, candidate 2)
 #   3. lm0    candidate 28's LM stage on the expert data: a 12 s window (LM-frame stride 6,
 #             clips of 150 frames, 25 LM frames: longer than the 20-frame window, so eviction is
 #             trained), --instruction-weight 0.5 --counterfactual 0.5, 900 steps, seed 0
@@ -32,7 +35,8 @@
 # here the drivers are this chain's own models, ROUNDS × (40 junction + 32 highway / racetrack)
 # routes at ROUTES=8 (candidate 42: 200 + 96).
 #
-#   ENC_FROM     the checkpoint whose encoder the chain keeps (default checkpoints/vldrive-mini)
+#   ENC_FROM     the frozen encoder the chain keeps (default checkpoints/vldrive-mini-encoder, the
+#                encoder of every candidate since candidate 3; a checkpoint directory works too)
 #   PARTS        the routes the DAgger models drive (dagger-round.sh's NAME:SCENARIOS list;
 #                default the junction and the highway / racetrack parts)
 #   LM0_STEPS / ROUND_STEPS   lm0's steps (default the recipe's 900) / each fine-tune's (300)
@@ -61,7 +65,7 @@ ROUNDS=${ROUNDS:-2}
 ROUTES=${ROUTES:-8}
 SEED=${SEED:-1}
 FINAL_STEPS=${FINAL_STEPS:-1800}
-ENC_FROM=${ENC_FROM:-checkpoints/vldrive-mini}
+ENC_FROM=${ENC_FROM:-checkpoints/vldrive-mini-encoder}
 PARTS=${PARTS:-"roundabout:roundabout-exit-2,roundabout-exit-3 \
 intersection:intersection-left,intersection-right,intersection-straight \
 highway:highway-follow,highway-lane-left,highway-lane-right,racetrack-follow"}

@@ -1,41 +1,58 @@
 #!/usr/bin/env bash
-# Build the shipped default model, checkpoints/vldrive-mini, from nothing but this repository:
-# the simulator's expert collects the data, then the two training stages run. Every seed is
-# fixed, so the same commands give the same data (byte for byte) and, on the same machine and
-# torch build, the same weights. `make model` runs this when the checkpoint is missing.
-# Measured on the 2-core dev machine (issue 14's recipe, 45.6k frames): collect 10.3 min,
-# frame store ~5 min, encoder 1200 steps ~37 min, feature cache 13.2 min, LM stage 900 steps
-# 29.4 min: ~95 min — over the 90-minute budget (the recipe before it: ~70 min on 30k frames).
-# The feature cache now encodes through the encoder's fast path: ×1.3–2.0 a frame in three runs
-# of bench/train_encoder_cost.py; a whole fast-path cache build, 89.3k frames of the DAgger
-# aggregate data-7400, took 15.0 min (10.1 ms a frame, against 17.4 for the eager 13.2 min):
-# on these 45.6k frames ~7.7 min, so ~89 min in all (not yet timed as a whole run).
-# The LM stage lays out its sequences with one gather since session 35 (bench/train_lm_step.py):
-# this recipe's first 60 steps on this data took 80.8 s against 99.1 s before, byte-identical
-# weights (x1.23; candidate 28's longer clips x1.38), so ~24 min instead of 29.4: ~83 min expected.
-# On a CPU without bf16 arithmetic (the AVX2-only AMD EPYC of session 38) training runs fp32
-# (vldrive/precision.py; bf16 emulated would be x9 a step): collect 12.5 min there, and
-# bench/results/precision.md's fp32 steps put the encoder stage at ~60 min.
-# (The checkpoint is committed, so `make serve` never waits for this; the 40-minute recipe of
-# the first model, 700 encoder steps on 24k frames, did not learn to keep its lane.)
+# Build the shipped default model, checkpoints/vldrive-mini, from this repository and its frozen
+# encoder: the simulator's expert collects the data, then issue 14's chain trains the rest on
+# top of checkpoints/vldrive-mini-encoder. Every seed is fixed, so the same commands give the
+# same data (byte for byte) and, on the same machine and torch build, the same weights.
+# `make model` runs this when the checkpoint is missing.
+#
+# Two recipes (MODEL_RECIPE):
+#   chain (default)  the encoder is an input, as in the paper (LMDrive's pre-trained encoder,
+#       kept fixed): checkpoints/vldrive-mini-encoder, committed. scripts/make-candidate.sh then
+#       runs lm0 (the LM stage on the expert data, 900 steps), two DAgger rounds (lm0 and then
+#       its fine-tune drive 72 junction, highway and racetrack routes each while the expert
+#       labels every frame and takes over when the car strays) and the final LM stage on all of
+#       it (1800 steps, seed 1). Three runs (candidates 48, 50, 51; 50 is the shipped model):
+#       short 0.87 ± 0.03 of the expert, tiny 0.78 ± 0.03, long model DS 54-65.
+#   scratch  the encoder too: pre-trained per frame (mini-encoder, 1200 steps), then one LM
+#       stage (900 steps) on the expert data, no DAgger. ~87 min here; its model is worse
+#       (candidate 47: tiny 0.67-0.71, exits 2 / 3 never taken) and its encoder loses the right
+#       turns (candidate 2), which is why the chain keeps the committed one.
+# Measured on the 2-core AVX2 EPYC (fp32 training, vldrive/precision.py): the chain from nothing
+# (candidate 48) ~127 min; collect 14.6, lm0 31-34 (the expert data's frame store and feature
+# cache ~16 of it), round 1 17-27, round 2 12-15, final 29-39. Over the 90-minute target.
+# Cut to 450 / 1200 steps (candidate 52: 69.9 min after the data and its cache, ~100 in all)
+# it lost the left turns and roundabout exit 2 (tiny 0.72, bench/results/candidates/c52_cut.md),
+# so the cut is not the default. The rounds' driving (25 min) is a lever: the policy through
+# the service stack costs ~33 ms a frame, the expert ~11 (bench/results/dagger_cost.md).
+# (The checkpoint is committed, so `make serve` never waits for this.)
 # Run it alone: a second busy process makes 2-thread torch collapse (7 s instead of 1 s a step).
-#   MODEL_WORK   where the data and the runs go (default .cache/model; ~4 GB)
-#   MODEL_OUT    the checkpoint directory written at the end (default checkpoints/vldrive-mini)
-#   MODEL_STAGES which stages run (default "collect encoder lm"; scripts/make-candidate.sh runs
-#                collect alone for its data)
-#   LM_ARGS      extra flags for the LM stage, for experiments on the recipe (default none: the
-#                recipe as it is), e.g. LM_ARGS='--ema 0.995' (OUT/model the average of the
-#                weights, WORK/lm/model-raw as trained: one run gives both)
+#   MODEL_WORK   where the data and the runs go (default .cache/model; ~20 GB with the rounds)
+#   MODEL_OUT    the checkpoint directory written at the end (default checkpoints/vldrive-mini;
+#                its other files, the model card, are left as they are)
+#   MODEL_RECIPE chain (default) or scratch
+#   ENCODER      the frozen encoder the chain starts from (default checkpoints/vldrive-mini-encoder;
+#                a checkpoint directory works too; scripts/encoder-only.py --encoder writes one)
+#   MODEL_STAGES which stages run (default "collect chain", scratch: "collect encoder lm";
+#                scripts/make-candidate.sh runs collect alone for its data)
+#   LM_ARGS      scratch: extra flags for the LM stage (e.g. '--ema 0.995')
+#   LM0_STEPS / FINAL_STEPS / ROUNDS / ROUTES / SEED / TRAIN_ARGS / COLLECT_ARGS / PARTS
+#                chain: read by scripts/make-candidate.sh (its defaults: the recipe above)
 set -euo pipefail
 cd "$(dirname "$0")/.."
 PY=${PY:-.venv/bin/python}
 WORK=${MODEL_WORK:-.cache/model}
 OUT=${MODEL_OUT:-checkpoints/vldrive-mini}
 DATA="$WORK/data"
+RECIPE=${MODEL_RECIPE:-chain}
+case $RECIPE in
+  chain) DEFAULT_STAGES="collect chain" ;;
+  scratch) DEFAULT_STAGES="collect encoder lm" ;;
+  *) echo "MODEL_RECIPE: must be chain or scratch, got '$RECIPE'" >&2; exit 2 ;;
+esac
 export OMP_WAIT_POLICY=PASSIVE
 start=$(date +%s)
 stage() { echo "[make-model] $1 done at $(( $(date +%s) - start )) s"; }
-STAGES=" ${MODEL_STAGES:-collect encoder lm} "
+STAGES=" ${MODEL_STAGES:-$DEFAULT_STAGES} "
 runs() { [[ $STAGES == *" $1 "* ]]; }
 
 # 1. data: route seeds 0… (evaluation uses seeds >= 100000), DART-style steering noise.
@@ -52,14 +69,30 @@ done
 stage collect
 fi
 
-# 2. encoder pre-training (per frame, command-conditioned waypoints), seed 0
+# 2. chain: the LM stages on the frozen encoder, with two DAgger rounds (scripts/make-candidate.sh)
+if runs chain; then
+  ENC_FROM=${ENCODER:-checkpoints/vldrive-mini-encoder} CAND_WORK="$WORK/chain" DATA="$DATA" \
+      PY=$PY scripts/make-candidate.sh "$WORK/final"
+  mkdir -p "$OUT"
+  # only the model's own files: the directory's model card stays (--export would remove it)
+  for f in config.json model.safetensors tokenizer.json; do
+    cp "$WORK/final/model/$f" "$OUT/$f"
+  done
+  cp "$WORK/final/loss.png" "$OUT/loss-lm.png" 2>/dev/null || true
+  rm -f "$OUT/loss-encoder.png"      # the encoder was not trained here
+  stage chain
+  echo "default model written to $OUT in $(( $(date +%s) - start )) s"
+  exit 0
+fi
+
+# 2'. scratch: encoder pre-training (per frame, command-conditioned waypoints), seed 0
 if runs encoder; then
 "$PY" -m apps.cli train --recipe mini-encoder --data "$DATA" --out "$WORK/encoder" --seed 0
 stage encoder
 fi
 runs lm || exit 0
 
-# 3. CCDP + MEFA + LM + heads on clips, frozen encoder through the feature cache, seed 0
+# 3'. scratch: CCDP + MEFA + LM + heads on clips, frozen encoder through the feature cache, seed 0
 "$PY" -m apps.cli train --recipe mini-lm --data "$DATA" --out "$WORK/lm" --seed 0 \
     --init "$WORK/encoder/model" --export "$OUT" ${LM_ARGS:-}
 

@@ -1,7 +1,9 @@
-"""scripts/make-candidate.sh end to end on a tiny model: every stage of issue 14's chain runs
-for real (the simulator's expert, `vldrive collect --policy-checkpoint` with the chain's own
-models driving, `apps.data.merge`, `vldrive train`), the final stage trains from the kept
-encoder on the expert's and every round's routes, and a second run resumes to nothing.
+"""scripts/make-model.sh's default recipe end to end on a tiny model: make model's chain
+(scripts/make-candidate.sh) runs every stage of issue 14's chain for real (the simulator's
+expert, `vldrive collect --policy-checkpoint` with the chain's own models driving,
+`apps.data.merge`, `vldrive train`) from a frozen-encoder directory, the final stage trains from
+the kept encoder on the expert's and every round's routes, the checkpoint lands in MODEL_OUT
+beside the model card already there, and a second run resumes to nothing.
 The shapes are cut down (one short route per round, a few steps) through the script's own
 knobs, so what is tested is the chain's wiring, not its recipe's quality."""
 from __future__ import annotations
@@ -16,13 +18,13 @@ from pathlib import Path
 import torch
 from safetensors.torch import load_file
 
-from vldrive.checkpoint import save_checkpoint
+from vldrive.checkpoint import ENCODER_FILE, save_encoder
 from vldrive.config import VLDriveConfig
 from vldrive.model import VLDrive
 from vldrive.tokenizer import default_tokenizer
 
 ROOT = Path(__file__).resolve().parent.parent
-SCRIPT = ROOT / "scripts" / "make-candidate.sh"
+SCRIPT = ROOT / "scripts" / "make-model.sh"
 SCENARIO = "intersection-straight"
 ROUTE_M = "30"
 
@@ -37,23 +39,26 @@ def _sha(path: Path) -> str:
 
 def test_chain_runs_every_stage_trains_on_its_dagger_routes_and_resumes(tmp_path):
     torch.manual_seed(0)
-    src = tmp_path / "src"                       # stands in for the shipped checkpoint
-    save_checkpoint(VLDrive(VLDriveConfig.from_name("vldrive-tiny")).eval(), src,
-                    default_tokenizer())
+    src = tmp_path / "src"                       # stands in for checkpoints/vldrive-mini-encoder
+    save_encoder(VLDrive(VLDriveConfig.from_name("vldrive-tiny")).eval(), src,
+                 default_tokenizer())
     data = tmp_path / "expert" / "data"
     subprocess.run([sys.executable, "-m", "apps.cli", "collect", "--out", str(data),
                     "--scenarios", SCENARIO, "--routes", "2", "--seed", "0", "--route-m",
                     ROUTE_M, "--preset", "vldrive-tiny", "--workers", "1", "--quiet"],
                    cwd=ROOT, check=True, capture_output=True, timeout=300)
-    work, out = tmp_path / "work", tmp_path / "final"
-    env = dict(os.environ, PY=sys.executable, CAND_WORK=str(work), DATA=str(data),
-               ENC_FROM=str(src), ROUNDS="2", ROUTES="1", PARTS=f"straight:{SCENARIO}",
+    work, out = tmp_path / "expert" / "chain", tmp_path / "expert" / "final"
+    ckpt = tmp_path / "ckpt"
+    ckpt.mkdir()
+    (ckpt / "MODEL_CARD.md").write_text("card\n")
+    env = dict(os.environ, PY=sys.executable, MODEL_WORK=str(tmp_path / "expert"),
+               MODEL_OUT=str(ckpt), MODEL_STAGES="chain", ENCODER=str(src), ROUNDS="2", ROUTES="1", PARTS=f"straight:{SCENARIO}",
                COLLECT_ARGS=f"--route-m {ROUTE_M}", LM0_STEPS="2", ROUND_STEPS="2",
                FINAL_STEPS="3", SEED="1",
                TRAIN_ARGS="--batch 2 --val-items 2 --workers 1 --threads 1")
 
     def run():
-        r = subprocess.run(["bash", str(SCRIPT), str(out)], cwd=ROOT, env=env,
+        r = subprocess.run(["bash", str(SCRIPT)], cwd=ROOT, env=env,
                            capture_output=True, text=True, timeout=900)
         assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-4000:]
         return r.stdout + r.stderr
@@ -62,6 +67,7 @@ def test_chain_runs_every_stage_trains_on_its_dagger_routes_and_resumes(tmp_path
     stages = [line.split()[1] for line in log.splitlines()
               if line.startswith("[make-candidate]")]
     assert stages == ["data", "enc", "lm0", "round1", "round2", "final"]
+    assert "[make-model] chain done" in log and "[make-model] collect" not in log
 
     # the rounds: round 1's driver is lm0 and it is fine-tuned (the next driver); the last
     # round only collects; each round's route comes from its own route seed
@@ -87,14 +93,19 @@ def test_chain_runs_every_stage_trains_on_its_dagger_routes_and_resumes(tmp_path
     assert (t["init"], t["data"]) == (str(work / "enc"), str(final_data))
     assert (t["lm_frame_stride"], t["clip_frames"]) == (6, 150)
     assert (t["instruction_weight"], t["counterfactual"]) == (0.5, 0.5)
-    kept = load_file(str(src / "model.safetensors"))
+    kept = load_file(str(src / ENCODER_FILE))
     got = load_file(str(out / "model" / "model.safetensors"))
-    enc = [k for k in kept if k.startswith("encoder.")]
-    assert enc and all(torch.equal(kept[k], got[k]) for k in enc)
-    assert any(not torch.equal(kept[k], got[k]) for k in kept if not k.startswith("encoder."))
+    enc = [k for k in got if k.startswith("encoder.")]
+    assert enc and sorted(enc) == sorted(kept)
+    assert all(torch.equal(kept[k], got[k]) for k in enc)
+
+    # the checkpoint: the final model's files, next to the card that was there
+    for f in ("config.json", "model.safetensors", "tokenizer.json"):
+        assert _sha(ckpt / f) == _sha(out / "model" / f), f
+    assert (ckpt / "MODEL_CARD.md").read_text() == "card\n"
 
     # a second run finds every stage's result and trains nothing
     before = _sha(out / "model" / "model.safetensors")
     log = run()
     assert "[train]" not in log and "[collect]" not in log
-    assert _sha(out / "model" / "model.safetensors") == before
+    assert _sha(out / "model" / "model.safetensors") == before == _sha(ckpt / "model.safetensors")
