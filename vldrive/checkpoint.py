@@ -77,22 +77,9 @@ def load_checkpoint(directory: str | Path, dtype: str | torch.dtype = "fp32",
     d = Path(directory)
     cfg = read_config(d)
     model = VLDrive(cfg, with_reconstruction=with_reconstruction)
-    want = model.state_dict()
-    got: dict[str, torch.Tensor] = {}
-    with safe_open(str(d / WEIGHTS_FILE), framework="pt") as f:
-        for k in f.keys():
-            if k.startswith(TRAINING_ONLY_PREFIXES) and not with_reconstruction:
-                continue        # never materialise the training branch for serving
-            if k not in want:
-                raise ValueError(f"weights: unexpected key {k!r}")
-            t = f.get_tensor(k)
-            if tuple(t.shape) != tuple(want[k].shape):
-                raise ValueError(f"weights: {k!r} has shape {tuple(t.shape)}, "
-                                 f"expected {tuple(want[k].shape)}")
-            got[k] = t
-    missing = [k for k in want if k not in got]
-    if missing:
-        raise ValueError(f"weights: missing key {missing[0]!r} ({len(missing)} missing)")
+    # never materialise the training branch for serving
+    skip = (lambda k: k.startswith(TRAINING_ONLY_PREFIXES)) if not with_reconstruction else None
+    got = _read_strict(d / WEIGHTS_FILE, model.state_dict(), "weights", skip)
     model.load_state_dict(got, strict=True)
     model = model.to(parse_dtype(dtype)).eval()
     tok = InstructionTokenizer.load(d / TOKENIZER_FILE)
@@ -142,24 +129,31 @@ def load_encoder_state(directory: str | Path, model: VLDrive) -> dict[str, torch
         raise FileNotFoundError(f"encoder: neither {d / ENCODER_FILE} nor {d / WEIGHTS_FILE} "
                                 f"found")
     want = {k: v for k, v in model.state_dict().items() if k.startswith(ENCODER_PREFIX)}
+    # a full checkpoint's other weights are not ours; in an encoder file they are an error
+    skip = (lambda k: not k.startswith(ENCODER_PREFIX)) if path.name == WEIGHTS_FILE else None
+    return _read_strict(path, want, "encoder weights", skip, f" in {path}")
+
+
+def _read_strict(path: Path, want: dict[str, torch.Tensor], label: str,
+                 skip=None, where: str = "") -> dict[str, torch.Tensor]:
+    """The tensors of a safetensors file for the keys of want, each with want's shape: a key
+    want lacks (unless skip(key)), a shape that differs or a key of want the file lacks is a
+    ValueError naming the key."""
     got: dict[str, torch.Tensor] = {}
     with safe_open(str(path), framework="pt") as f:
         for k in f.keys():
-            if not k.startswith(ENCODER_PREFIX):
-                if path.name == ENCODER_FILE:
-                    raise ValueError(f"encoder weights: unexpected key {k!r} in {path}")
-                continue                      # a full checkpoint: its other weights are not ours
+            if skip is not None and skip(k):
+                continue
             if k not in want:
-                raise ValueError(f"encoder weights: unexpected key {k!r} in {path}")
+                raise ValueError(f"{label}: unexpected key {k!r}{where}")
             t = f.get_tensor(k)
             if tuple(t.shape) != tuple(want[k].shape):
-                raise ValueError(f"encoder weights: {k!r} has shape {tuple(t.shape)}, "
-                                 f"expected {tuple(want[k].shape)}")
+                raise ValueError(f"{label}: {k!r} has shape {tuple(t.shape)}, "
+                                 f"expected {tuple(want[k].shape)}{where}")
             got[k] = t
     missing = [k for k in want if k not in got]
     if missing:
-        raise ValueError(f"encoder weights: missing key {missing[0]!r} ({len(missing)} missing) "
-                         f"in {path}")
+        raise ValueError(f"{label}: missing key {missing[0]!r} ({len(missing)} missing){where}")
     return got
 
 
