@@ -209,11 +209,12 @@ class TrainConfig:
 TRAIN_PRESETS: dict[str, dict] = {
     "mini-encoder": dict(stage="encoder", preset="vldrive-mini", steps=1200, batch=32, lr=2e-3,
                          warmup=40, val_every=200, ckpt_every=200, val_items=384),
-    # 25 LM frames (5 s) per clip over a served window of 20, so the last LM frames of a long
-    # clip are predicted after eviction, as served (40 LM frames doubled the step time); the
-    # end flag's positives (~1 % of LM frames) weighted 10×
+    # 25 LM frames per clip (150 sensor frames at vldrive-mini's LM-frame stride 6: 15 s) over
+    # a served window of 20, so the last LM frames of a long clip are predicted after eviction,
+    # as served (40 LM frames doubled the step time); the end flag's positives (~1 % of LM
+    # frames) weighted 10×
     "mini-lm": dict(stage="lm", steps=900, batch=8, lr=1e-3, warmup=50, val_every=150,
-                    ckpt_every=150, val_items=96, clip_frames=50, frame_window=20,
+                    ckpt_every=150, val_items=96, clip_frames=150, frame_window=20,
                     still_drop=1.0, end_pos_weight=10.0),
     # for tests and smoke runs
     # (one thread: tiny ops on two threads stall when another process is busy)

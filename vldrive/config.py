@@ -367,8 +367,12 @@ def _mini() -> VLDriveConfig:
         pruning={"min_keep": 6, "rec_layers": 2},
         mefa={"qformer_hidden": 192, "qformer_layers": 2, "qformer_ffn_dim": 384},
         lm={"hidden": 256, "ffn_dim": 688},
-        # 20 LM frames (4 s) of context: what the default model is trained on (make model)
-        frame_window=20)
+        # the end flag's positives (~1 % of LM frames) count 10× in its CE (recipe mini-lm)
+        loss={"end_pos_weight": 10.0},
+        # 20 LM frames of context at LM-frame stride 6 (12 s): what the default model is
+        # trained on (make model's chain, issue 14): a roundabout's third exit needs the two
+        # branches already passed in view, and an 8 s window held only one at branch 3
+        frame_window=20, lm_frame_stride=6)
 
 
 def _tiny() -> VLDriveConfig:
