@@ -54,6 +54,13 @@ start=$(date +%s)
 stage() { echo "[make-model] $1 done at $(( $(date +%s) - start )) s"; }
 STAGES=" ${MODEL_STAGES:-$DEFAULT_STAGES} "
 runs() { [[ $STAGES == *" $1 "* ]]; }
+# install_model RUN: RUN/model's own files into OUT, and RUN's loss curve; the directory's other files
+# (the model card) stay, which `vldrive train --export` (it replaces the directory) would not keep
+install_model() {
+  mkdir -p "$OUT"
+  for f in config.json model.safetensors tokenizer.json; do cp "$1/model/$f" "$OUT/$f"; done
+  cp "$1/loss.png" "$OUT/loss-lm.png" 2>/dev/null || true
+}
 
 # 1. data: route seeds 0… (evaluation uses seeds >= 100000), DART-style steering noise.
 # 20 routes per roundabout exit (8 left exits 2 / 3 never taken: the model left at exit 1),
@@ -73,12 +80,7 @@ fi
 if runs chain; then
   ENC_FROM=${ENCODER:-checkpoints/vldrive-mini-encoder} CAND_WORK="$WORK/chain" DATA="$DATA" \
       PY=$PY scripts/make-candidate.sh "$WORK/final"
-  mkdir -p "$OUT"
-  # only the model's own files: the directory's model card stays (--export would remove it)
-  for f in config.json model.safetensors tokenizer.json; do
-    cp "$WORK/final/model/$f" "$OUT/$f"
-  done
-  cp "$WORK/final/loss.png" "$OUT/loss-lm.png" 2>/dev/null || true
+  install_model "$WORK/final"
   rm -f "$OUT/loss-encoder.png"      # the encoder was not trained here
   stage chain
   echo "default model written to $OUT in $(( $(date +%s) - start )) s"
@@ -94,8 +96,8 @@ runs lm || exit 0
 
 # 3'. scratch: CCDP + MEFA + LM + heads on clips, frozen encoder through the feature cache, seed 0
 "$PY" -m apps.cli train --recipe mini-lm --data "$DATA" --out "$WORK/lm" --seed 0 \
-    --init "$WORK/encoder/model" --export "$OUT" ${LM_ARGS:-}
+    --init "$WORK/encoder/model" ${LM_ARGS:-}
 
-cp "$WORK/lm/loss.png" "$OUT/loss-lm.png" 2>/dev/null || true
+install_model "$WORK/lm"
 cp "$WORK/encoder/loss.png" "$OUT/loss-encoder.png" 2>/dev/null || true
 echo "default model written to $OUT in $(( $(date +%s) - start )) s"
